@@ -1,0 +1,158 @@
+"""The ``labflow`` command. Core subcommands live here; plugins add their own by hook.
+
+Every failure the user can cause ends in one line on stderr and a non-zero exit, never a
+traceback. ``LABFLOW_DEBUG=1`` shows the traceback of an unexpected error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+from labflow import __version__
+from labflow.errors import UsageError
+from labflow.plugins import PluginError, get_registry
+from labflow.recipe import RecipeError
+from labflow.tables import format_table
+
+# --- core subcommands -----------------------------------------------------------------------
+
+
+def _cmd_plugins(args: argparse.Namespace) -> int:
+    rows = [(e.plugin, e.kind, e.name) for e in get_registry().rows()]
+    if args.json:
+        print(json.dumps([dict(zip(("plugin", "kind", "name"), r, strict=True)) for r in rows]))
+        return 0
+    print(format_table(("plugin", "kind", "name"), rows))
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from labflow import recipe
+
+    loaded = recipe.load_checked(args.recipe)
+    r = loaded.recipe
+    print(f"{args.recipe}: ok ({len(r.pipeline)} stages, {len(r.devices)} devices)")
+    return 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from labflow.recipe import json_schema
+
+    print(json.dumps(json_schema(), indent=2))
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from labflow import runner
+
+    return runner.main(args)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from labflow.store import StoreError, open_existing
+
+    try:
+        store = open_existing(args.dir)
+    except StoreError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        n = store.export_csv(args.out)
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
+    finally:
+        store.close()
+    print(f"{args.out}: {n} measurements")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    bench = get_registry().get("benchmark", args.benchmark)
+    return int(bench.run(args) or 0)
+
+
+# --- parser ---------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="labflow", description="Run self-driving, contact-based characterisation labs."
+    )
+    parser.add_argument("--version", action="version", version=f"labflow {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("plugins", help="list loaded plugins: plugin, kind, name")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_cmd_plugins)
+
+    p = sub.add_parser("check", help="validate a recipe (exit 0 if valid, else 1)")
+    p.add_argument("recipe", help="recipe YAML file")
+    p.set_defaults(func=_cmd_check)
+
+    p = sub.add_parser("schema", help="print the recipe JSON Schema")
+    p.set_defaults(func=_cmd_schema)
+
+    p = sub.add_parser("run", help="run a recipe")
+    p.add_argument("recipe", help="recipe YAML file")
+    p.add_argument("--out", metavar="DIR", help="run directory (default: a new one under runs/)")
+    p.add_argument("--resume", metavar="DIR", help="continue a stopped or killed run")
+    p.add_argument("--force", action="store_true", help="resume even if the recipe changed")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=None,
+        metavar="X",
+        help="simulated seconds per wall second (simulated devices only)",
+    )
+    p.add_argument("--dry-run", action="store_true", help="print the stage graph; touch nothing")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("export", help="write a run's measurements as CSV")
+    p.add_argument("dir", help="run directory")
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
+    p.set_defaults(func=_cmd_export)
+
+    registry = get_registry()
+    benches = registry.names("benchmark")
+    p = sub.add_parser("bench", help="run a benchmark and print a table")
+    bench_sub = p.add_subparsers(dest="benchmark", metavar="NAME")
+    for name in benches:
+        bench = registry.get("benchmark", name)
+        bp = bench_sub.add_parser(name, help=bench.help)
+        bench.configure(bp)
+        bp.set_defaults(func=_cmd_bench)
+
+    for name in registry.names("command"):
+        command = registry.get("command", name)
+        cp = sub.add_parser(name, help=command.help)
+        command.configure(cp)
+        cp.set_defaults(func=lambda a, c=command: int(c.run(a) or 0))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        return int(args.func(args) or 0)
+    except (RecipeError, PluginError, UsageError) as exc:
+        print(f"labflow: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("labflow: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a last line of defence: one line, never a traceback
+        if os.environ.get("LABFLOW_DEBUG"):
+            raise
+        print(f"labflow: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,298 @@
+"""Poses, frames, regions, and the one contact-validity check.
+
+Conventions (DESIGN.md, section 5):
+
+* Image pixels: x right, y down. A pose is ``(x, y, theta_deg)``: the midpoint of the contact
+  segment and its angle, measured from +x toward +y.
+* Robot frame: X, Y in mm and yaw in degrees; the pose names the contact point, not the pivot.
+  In the simulated lab the frames are aligned, so theta in a rectified image equals robot yaw.
+
+The contact check is the single implementation used by the end effectors (before touchdown)
+and by the pose predictors (for repair and for metrics). It works in any frame: give the rules
+in mm and the region's units per mm.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A contact pose: segment midpoint (x, y) and angle theta in degrees."""
+
+    x: float
+    y: float
+    theta_deg: float
+
+    def endpoints(self, length: float) -> tuple[np.ndarray, np.ndarray]:
+        """The two ends of a contact segment of ``length`` centred on the pose."""
+        t = math.radians(self.theta_deg)
+        half = 0.5 * length * np.array([math.cos(t), math.sin(t)])
+        mid = np.array([self.x, self.y])
+        return mid - half, mid + half
+
+    def is_finite(self) -> bool:
+        return all(math.isfinite(v) for v in (self.x, self.y, self.theta_deg))
+
+    def as_list(self) -> list[float]:
+        return [self.x, self.y, self.theta_deg]
+
+
+@dataclass(frozen=True)
+class PixelFrame:
+    """Maps pixel coordinates (x right, y down, pixel centres at integers) to a plane in mm.
+
+    ``origin`` is where pixel (0, 0)'s centre lies; axes are aligned with the plane's X and Y.
+    """
+
+    origin: tuple[float, float] = (0.0, 0.0)
+    mm_per_px: float = 1.0
+
+    def to_mm(self, pts: np.ndarray) -> np.ndarray:
+        return np.asarray(pts, float) * self.mm_per_px + np.asarray(self.origin)
+
+    def to_px(self, pts: np.ndarray) -> np.ndarray:
+        return (np.asarray(pts, float) - np.asarray(self.origin)) / self.mm_per_px
+
+    def pose_to_mm(self, pose: Pose) -> Pose:
+        x, y = self.to_mm(np.array([pose.x, pose.y]))
+        return Pose(float(x), float(y), pose.theta_deg)
+
+    def pose_to_px(self, pose: Pose) -> Pose:
+        x, y = self.to_px(np.array([pose.x, pose.y]))
+        return Pose(float(x), float(y), pose.theta_deg)
+
+
+# --- Regions --------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class Region(Protocol):
+    """A closed area in some frame that a contact segment must stay inside."""
+
+    def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
+        """Smallest distance from segment ``ab`` to the edge; negative if any part is outside."""
+        ...
+
+    def area(self) -> float: ...
+
+
+def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points ``p`` (..., 2) to segments ``ab`` (broadcasting)."""
+    ab = b - a
+    denom = np.maximum(np.sum(ab * ab, axis=-1), _EPS)
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / denom, 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    return np.linalg.norm(p - nearest, axis=-1)
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (
+        b[..., 0] - o[..., 0]
+    )
+
+
+def segments_cross(a1: np.ndarray, b1: np.ndarray, a2: np.ndarray, b2: np.ndarray) -> np.ndarray:
+    """Whether segments ``a1b1`` and ``a2b2`` properly cross (broadcasting)."""
+    d1 = _cross(a2, b2, a1)
+    d2 = _cross(a2, b2, b1)
+    d3 = _cross(a1, b1, a2)
+    d4 = _cross(a1, b1, b2)
+    return (d1 * d2 < 0) & (d3 * d4 < 0)
+
+
+def segment_distance(a1: np.ndarray, b1: np.ndarray, a2: np.ndarray, b2: np.ndarray) -> np.ndarray:
+    """Shortest distance between segments ``a1b1`` and ``a2b2``; zero where they cross."""
+    d = np.minimum.reduce(
+        [
+            point_segment_distance(a1, a2, b2),
+            point_segment_distance(b1, a2, b2),
+            point_segment_distance(a2, a1, b1),
+            point_segment_distance(b2, a1, b1),
+        ]
+    )
+    return np.where(segments_cross(a1, b1, a2, b2), 0.0, d)
+
+
+@dataclass(frozen=True)
+class PolygonRegion:
+    """A simple polygon; exact distances, used for hand-made cases and simulator truth."""
+
+    vertices: np.ndarray  # (n, 2)
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, float)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
+            raise ValueError("a polygon needs at least 3 (x, y) vertices")
+        object.__setattr__(self, "vertices", v)
+
+    def _edges(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices, np.roll(self.vertices, -1, axis=0)
+
+    def contains(self, pts: np.ndarray) -> np.ndarray:
+        """Even-odd rule point-in-polygon for points (..., 2)."""
+        pts = np.asarray(pts, float)
+        a, b = self._edges()
+        px, py = pts[..., 0, None], pts[..., 1, None]
+        straddles = (a[:, 1] > py) != (b[:, 1] > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+        return (np.sum(straddles & (px < x_at), axis=-1) % 2) == 1
+
+    def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
+        ea, eb = self._edges()
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        dist = float(np.min(segment_distance(a, b, ea, eb)))
+        mid_inside = bool(self.contains((a + b) / 2))
+        crosses = bool(np.any(segments_cross(a, b, ea, eb)))
+        if mid_inside and not crosses:
+            return dist
+        return -dist if dist > 0 else -_EPS
+
+    def area(self) -> float:
+        x, y = self.vertices[:, 0], self.vertices[:, 1]
+        return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+class MaskRegion:
+    """A binary mask placed in a frame; distances come from a signed distance field.
+
+    The field is built once (Euclidean distance transform) and sampled bilinearly along the
+    segment at steps much finer than a pixel, so the check costs microseconds per contact.
+    """
+
+    def __init__(self, mask: np.ndarray, frame: PixelFrame | None = None) -> None:
+        from scipy.ndimage import distance_transform_edt
+
+        m = np.asarray(mask) != 0
+        if m.ndim != 2:
+            raise ValueError("a mask region needs a 2-D mask")
+        self.mask = m
+        self.frame = frame or PixelFrame()
+        # Pad so pixels on the array border count as next to the outside.
+        padded = np.pad(m, 1)
+        inside = distance_transform_edt(padded) - 0.5
+        outside = distance_transform_edt(~padded) - 0.5
+        self._sdf = np.where(padded, inside, -outside)[1:-1, 1:-1]
+
+    def signed_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""
+        px = self.frame.to_px(pts)
+        h, w = self._sdf.shape
+        x, y = px[..., 0], px[..., 1]
+        x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
+        y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+        fx, fy = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+        s = self._sdf
+        val = (
+            s[y0, x0] * (1 - fx) * (1 - fy)
+            + s[y0, x0 + 1] * fx * (1 - fy)
+            + s[y0 + 1, x0] * (1 - fx) * fy
+            + s[y0 + 1, x0 + 1] * fx * fy
+        )
+        off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
+        return np.where(off, -np.inf, val * self.frame.mm_per_px)
+
+    def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        length_px = float(np.linalg.norm(b - a)) / self.frame.mm_per_px
+        n = max(2, int(math.ceil(length_px * 4)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return float(np.min(self.signed_distance(a + t * (b - a))))
+
+    def area(self) -> float:
+        return float(self.mask.sum()) * self.frame.mm_per_px**2
+
+
+# --- The contact-validity check -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ContactRules:
+    """What makes a contact valid. Lengths in mm; DESIGN.md defaults."""
+
+    probe_length: float = 4.5
+    edge_clearance: float = 0.5
+    min_separation: float = 0.5
+    yaw_min_deg: float = 0.0
+    yaw_max_deg: float = 44.0
+
+    def in_units(self, units_per_mm: float) -> ContactRules:
+        """The same rules with lengths expressed in another unit (e.g. pixels)."""
+        return replace(
+            self,
+            probe_length=self.probe_length * units_per_mm,
+            edge_clearance=self.edge_clearance * units_per_mm,
+            min_separation=self.min_separation * units_per_mm,
+        )
+
+
+DEFAULT_RULES = ContactRules()
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The outcome of a contact check: ``ok``, or the reason it failed."""
+
+    ok: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+def check_contact(
+    pose: Pose,
+    region: Region,
+    others: Sequence[Pose] = (),
+    rules: ContactRules = DEFAULT_RULES,
+) -> Verdict:
+    """Check one contact against its film's region, the yaw range and other contacts.
+
+    ``pose``, ``region`` and ``rules`` must share one length unit (see
+    :meth:`ContactRules.in_units`).
+    """
+    if not pose.is_finite():
+        return Verdict(False, "pose is not finite")
+    lo, hi = rules.yaw_min_deg, rules.yaw_max_deg
+    if not (lo - _EPS <= pose.theta_deg <= hi + _EPS):
+        return Verdict(False, f"yaw {pose.theta_deg:.1f} deg outside [{lo:g}, {hi:g}]")
+    a, b = pose.endpoints(rules.probe_length)
+    clear = region.clearance(a, b)
+    if clear < 0:
+        return Verdict(False, "contact leaves the film")
+    if clear < rules.edge_clearance - _EPS:
+        return Verdict(False, f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})")
+    for i, other in enumerate(others):
+        oa, ob = other.endpoints(rules.probe_length)
+        gap = float(segment_distance(a, b, oa, ob))
+        if gap < rules.min_separation - _EPS:
+            return Verdict(
+                False, f"contact {gap:.3g} from contact {i} (needs {rules.min_separation:g})"
+            )
+    return Verdict(True)
+
+
+def check_contacts(
+    poses: Sequence[Pose], region: Region, rules: ContactRules = DEFAULT_RULES
+) -> list[Verdict]:
+    """Check a film's contacts in order: each must clear the ones accepted before it.
+
+    Of two contacts that are too close, the earlier stays valid, as it would be measured first.
+    """
+    accepted: list[Pose] = []
+    verdicts = []
+    for pose in poses:
+        verdict = check_contact(pose, region, accepted, rules)
+        if verdict:
+            accepted.append(pose)
+        verdicts.append(verdict)
+    return verdicts

@@ -1,0 +1,249 @@
+"""Small capability protocols and the data types every plugin shares.
+
+A device or plugin is any object with the right methods: nothing here is a base class to
+inherit from. The core never names a material, a probe or a firmware; an end effector declares
+what its measurements hold through a :class:`MeasurementSchema`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import AsyncIterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from labflow.geometry import PixelFrame, Pose, Region
+
+Status = Literal["measured", "flagged", "skipped", "failed"]
+FieldType = Literal["float", "int", "bool", "str"]
+
+
+# --- Shared data types ----------------------------------------------------------------------
+
+
+@dataclass
+class Film:
+    """One sample region on the substrate, in the robot frame (mm)."""
+
+    id: str
+    region: Region
+    centroid: tuple[float, float]
+    metadata: dict[str, Any] = field(default_factory=dict)
+    # Optional fixed-scale binary crop for pose predictors, and the frame it lives in.
+    crop: np.ndarray | None = None
+    crop_frame: Any = None
+
+
+@dataclass
+class Image:
+    """A camera frame. ``frame`` maps its pixels to the robot frame once rectified (else None)."""
+
+    pixels: np.ndarray
+    frame: PixelFrame | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class FilmSet:
+    """The films found on one substrate and, once predicted, their contact poses (robot frame)."""
+
+    films: list[Film]
+    image: Image | None = None
+    poses: dict[str, list[Pose]] = field(default_factory=dict)
+    batch: str = "0"  # which substrate (slide) in a multi-slide campaign
+
+
+@dataclass(frozen=True)
+class Target:
+    """One contact to make: pose ``index`` of film ``film``, in the robot frame."""
+
+    film: str
+    index: int
+    pose: Pose
+
+
+@dataclass
+class Plan:
+    """Targets in the order to visit them, from ``start``."""
+
+    targets: list[Target]
+    start: Pose
+    length_mm: float = 0.0
+    travel_s: float = 0.0
+    compute_s: float = 0.0
+    films: list[Film] = field(default_factory=list)
+    batch: str = "0"
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """A scalar an end effector records per measurement."""
+
+    type: FieldType = "float"
+    unit: str = ""
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """An array an end effector records per measurement."""
+
+    unit: str = ""
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class MeasurementSchema:
+    """What an end effector's measurements hold, so the store can keep and export them."""
+
+    fields: Mapping[str, FieldSpec] = field(default_factory=dict)
+    arrays: Mapping[str, ArraySpec] = field(default_factory=dict)
+
+    def check(self, measurement: Measurement) -> None:
+        """Raise ``ValueError`` if a measurement carries anything undeclared."""
+        extra = set(measurement.fields) - set(self.fields)
+        extra |= set(measurement.arrays) - set(self.arrays)
+        if extra:
+            raise ValueError(f"measurement carries undeclared data: {', '.join(sorted(extra))}")
+
+
+@dataclass
+class Measurement:
+    """The outcome of one contact: measured, flagged (measured but suspect), skipped or failed."""
+
+    film: str
+    pose_index: int
+    pose: Pose
+    status: Status
+    valid: bool
+    reason: str = ""
+    fields: dict[str, Any] = field(default_factory=dict)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    t_sim: float = 0.0
+    t_wall: float = 0.0
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something a sink may want to show or keep: ``kind`` names it, ``data`` carries it."""
+
+    kind: str
+    data: Mapping[str, Any]
+    t_sim: float = 0.0
+
+
+@dataclass
+class RunInfo:
+    """What lifecycle hooks and sinks learn about the run."""
+
+    run_dir: Path
+    recipe_name: str
+    seed: int
+    schema: MeasurementSchema
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# --- Capability protocols -------------------------------------------------------------------
+
+
+@runtime_checkable
+class Motion(Protocol):
+    """A positioner that moves a contact point to robot-frame poses."""
+
+    async def home(self) -> None: ...
+    async def move_to(self, pose: Pose) -> None: ...
+    async def position(self) -> Pose: ...
+    async def stop(self) -> None: ...
+
+
+@runtime_checkable
+class SourceMeter(Protocol):
+    """Sources a voltage and measures a current."""
+
+    async def sweep(self, voltages: Sequence[float]) -> np.ndarray: ...
+    async def make_safe(self) -> None: ...
+
+
+@runtime_checkable
+class Light(Protocol):
+    """A switchable light source with channels and levels in [0, 1]."""
+
+    async def set(self, channel: int, level: float) -> None: ...
+    async def off(self) -> None: ...
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """Returns frames like an OpenCV capture: HxWx3 uint8, BGR."""
+
+    async def capture(self) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """Finds films in an image."""
+
+    def segment(self, image: np.ndarray) -> list[Film]: ...
+
+
+@runtime_checkable
+class PosePredictor(Protocol):
+    """Predicts up to k contact poses per binary mask, in the mask's pixels."""
+
+    def predict(self, masks: Sequence[np.ndarray], k: int) -> list[list[Pose]]: ...
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """Orders nodes into an open path from a start.
+
+    ``cost`` is (n+1) x (n+1) with the start at row/column 0; the result lists node indices
+    0..n-1 (cost index minus one), each once.
+    """
+
+    def plan(self, cost: np.ndarray) -> list[int]: ...
+
+
+@runtime_checkable
+class EndEffector(Protocol):
+    """Measures at one contact pose; declares what its measurements hold."""
+
+    schema: MeasurementSchema
+
+    async def measure(self, film: Film, pose: Pose, index: int) -> Measurement: ...
+    async def make_safe(self) -> None: ...
+
+
+@runtime_checkable
+class Analyser(Protocol):
+    """Derives results from stored measurements."""
+
+    def analyse(self, films: Sequence[Film], measurements: Sequence[Measurement]) -> dict: ...
+
+
+@runtime_checkable
+class Sink(Protocol):
+    """Receives run events; a sink that raises is detached and the run goes on."""
+
+    def handle(self, event: Event) -> None: ...
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Stage(Protocol):
+    """A pipeline stage: reads items from ``inbox`` (None for a source) and emits items."""
+
+    async def run(self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Any) -> None: ...
+
+
+@runtime_checkable
+class Command(Protocol):
+    """A ``labflow`` subcommand or benchmark contributed by a plugin."""
+
+    help: str
+
+    def configure(self, parser: argparse.ArgumentParser) -> None: ...
+    def run(self, args: argparse.Namespace) -> int: ...

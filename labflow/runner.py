@@ -1,0 +1,164 @@
+"""``labflow run``: from a recipe file to a finished (or safely stopped) run directory.
+
+Signals: in a terminal, the first Ctrl-C pauses at the next safe point (the make-safe hooks run,
+then a prompt offers resume or stop) and a second one stops at once. Without a terminal,
+SIGINT or SIGTERM stops at once. Either way the make-safe sequence runs, everything committed
+stays committed, and ``--resume DIR`` continues the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from labflow import clock as clocks
+from labflow import recipe as recipes
+from labflow.engine import Engine, Outcome, State, compile_recipe
+from labflow.errors import UsageError
+from labflow.progress import Progress
+
+EXIT_STOPPED = 3
+
+
+def _setup_logging() -> None:
+    root = logging.getLogger("labflow")
+    if not root.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("labflow: %(levelname)s: %(message)s"))
+        root.addHandler(handler)
+        root.setLevel(logging.WARNING)
+
+
+def new_run_dir(parent: str | Path, name: str) -> Path:
+    """A fresh directory under ``parent`` named after the recipe and the start time."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(parent) / f"{name}-{stamp}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
+
+
+def main(args: argparse.Namespace) -> int:
+    _setup_logging()
+    loaded = recipes.load_checked(args.recipe)
+    graph = compile_recipe(loaded)
+    if args.dry_run:
+        print(graph.describe())
+        return 0
+    spec = loaded.recipe.clock
+    if args.time_scale is not None and not spec.simulated:
+        raise UsageError("--time-scale applies only to recipes with a simulated clock")
+    if args.time_scale is not None and not args.time_scale > 0:
+        raise UsageError("--time-scale must be positive")
+    clock = clocks.make(spec.simulated, args.time_scale or spec.time_scale)
+    if args.resume:
+        run_dir = Path(args.resume)
+        if not run_dir.is_dir():
+            raise UsageError(f"{run_dir}: no labflow run to resume here")
+    elif args.out:
+        run_dir = Path(args.out)
+        if (run_dir / "store.sqlite").exists():
+            raise UsageError(f"{run_dir} already holds a run; use --resume {run_dir}")
+    else:
+        run_dir = new_run_dir(loaded.recipe.output.dir, loaded.recipe.name)
+    interactive = sys.stdin.isatty() and sys.stdout.isatty()
+    engine = Engine(
+        graph,
+        run_dir,
+        clock,
+        resume=bool(args.resume),
+        force=args.force,
+        progress=Progress(),
+    )
+    outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+    write_summary(run_dir, outcome.summary)
+    print_result(run_dir, outcome)
+    if outcome.state is State.FAILED:
+        return 1
+    return EXIT_STOPPED if outcome.state is State.STOPPED else 0
+
+
+async def _run_with_signals(engine: Engine, interactive: bool) -> Outcome:
+    loop = asyncio.get_running_loop()
+    presses = 0
+
+    def on_interrupt() -> None:
+        nonlocal presses
+        presses += 1
+        if interactive and presses == 1 and engine.state is State.RUNNING:
+            print("\nlabflow: pausing at the next safe point (Ctrl-C again stops)", file=sys.stderr)
+            engine.request_pause()
+        else:
+            engine.stop_now()
+
+    if interactive:
+        engine.on_pause = lambda: _prompt(engine)
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            handler = on_interrupt if sig is signal.SIGINT else engine.stop_now
+            loop.add_signal_handler(sig, handler)
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
+            pass
+    try:
+        return await engine.run()
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+
+async def _prompt(engine: Engine) -> str:
+    """Ask resume-or-stop on the terminal without blocking the loop (a daemon thread reads)."""
+    loop = asyncio.get_running_loop()
+    answer: asyncio.Future[str] = loop.create_future()
+
+    def read() -> None:
+        try:
+            text = input("labflow: paused, contact made safe. [r]esume or [s]top? ")
+        except EOFError:
+            text = "s"
+        if not answer.done():
+            loop.call_soon_threadsafe(
+                lambda: answer.done() or answer.set_result(text.strip().lower())
+            )
+
+    threading.Thread(target=read, daemon=True).start()
+    stop_wait = asyncio.ensure_future(engine.wait_stop())
+    done, _ = await asyncio.wait({answer, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+    stop_wait.cancel()
+    if answer in done and answer.result().startswith("r"):
+        return "resume"
+    return "stop"
+
+
+def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
+    """summary.json, written atomically so a reader never sees half of it."""
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(run_dir / "summary.json")
+
+
+def print_result(run_dir: Path, outcome: Outcome) -> None:
+    s = outcome.summary
+    print(f"run: {run_dir} ({s['state']})")
+    print(
+        f"measurements: {s['measurements']} ({s['valid']} valid, {s['skipped']} skipped, "
+        f"{s['flagged']} flagged) on {s['films']} films"
+    )
+    sim = f", {s['sim_s']:.1f} s simulated" if s.get("simulated") else ""
+    print(f"time: {s['wall_s']:.1f} s wall{sim}, {s['per_hour']:.0f} measurements per hour")
+    if outcome.error:
+        print(f"labflow: {outcome.error}", file=sys.stderr)
+    if outcome.state is State.STOPPED:
+        print(f"labflow: stopped safely; continue with --resume {run_dir}", file=sys.stderr)

@@ -1,0 +1,315 @@
+"""The durable run journal: one SQLite database per run directory, in WAL mode.
+
+Every measurement is committed before the engine moves on. ``synchronous=NORMAL`` (default)
+survives a killed process: a committed transaction is in the WAL before ``commit`` returns.
+``synchronous=FULL`` also fsyncs the WAL on every commit, so it survives power loss, at a cost
+measured by ``labflow bench engine``.
+
+The store is generic: it keeps whatever arrays and scalar fields the end effector declared
+(its :class:`~labflow.protocols.MeasurementSchema` is saved with the run), plus the films and
+the planned targets, so a resumed run measures exactly the recorded poses.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sqlite3
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from labflow.geometry import Pose
+from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
+
+DB_NAME = "store.sqlite"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS sessions (
+    id INTEGER PRIMARY KEY, started REAL NOT NULL, wall_s REAL DEFAULT 0, sim_s REAL DEFAULT 0,
+    outcome TEXT DEFAULT 'running');
+CREATE TABLE IF NOT EXISTS films (
+    batch TEXT NOT NULL, id TEXT NOT NULL, cx REAL, cy REAL, metadata TEXT NOT NULL,
+    PRIMARY KEY (batch, id));
+CREATE TABLE IF NOT EXISTS targets (
+    batch TEXT NOT NULL, seq INTEGER NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
+    PRIMARY KEY (batch, seq), UNIQUE (batch, film, idx));
+CREATE TABLE IF NOT EXISTS measurements (
+    id INTEGER PRIMARY KEY, batch TEXT NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
+    x REAL, y REAL, yaw REAL, status TEXT NOT NULL, valid INTEGER NOT NULL, reason TEXT,
+    fields TEXT NOT NULL, t_sim REAL, t_wall REAL, session INTEGER,
+    UNIQUE (batch, film, idx));
+CREATE TABLE IF NOT EXISTS arrays (
+    measurement INTEGER NOT NULL REFERENCES measurements(id), name TEXT NOT NULL,
+    dtype TEXT NOT NULL, shape TEXT NOT NULL, data BLOB NOT NULL,
+    PRIMARY KEY (measurement, name));
+"""
+
+
+class StoreError(Exception):
+    """The run directory cannot be used as asked."""
+
+
+class Store:
+    """A run's database. Open one per process; all writes go through this object."""
+
+    def __init__(self, run_dir: str | Path, synchronous: str = "normal") -> None:
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.run_dir / DB_NAME
+        self.db = sqlite3.connect(self.path, isolation_level=None)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        level = synchronous.upper()
+        if level not in ("NORMAL", "FULL"):
+            raise StoreError(f"synchronous must be normal or full, not {synchronous!r}")
+        self.db.execute(f"PRAGMA synchronous={level}")
+        self.db.executescript(_SCHEMA)
+        self.session: int | None = None
+
+    def close(self) -> None:
+        self.db.close()
+
+    # --- metadata ---------------------------------------------------------------------------
+
+    def set_meta(self, **values: Any) -> None:
+        with self._tx():
+            for key, value in values.items():
+                self.db.execute(
+                    "INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value))
+                )
+
+    def meta(self, key: str, default: Any = None) -> Any:
+        row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return json.loads(row[0]) if row else default
+
+    def save_schema(self, schema: MeasurementSchema) -> None:
+        self.set_meta(
+            schema={
+                "fields": {k: asdict(v) for k, v in schema.fields.items()},
+                "arrays": {k: asdict(v) for k, v in schema.arrays.items()},
+            }
+        )
+
+    def schema(self) -> MeasurementSchema:
+        raw = self.meta("schema") or {"fields": {}, "arrays": {}}
+        return MeasurementSchema(
+            fields={k: FieldSpec(**v) for k, v in raw["fields"].items()},
+            arrays={k: ArraySpec(**v) for k, v in raw["arrays"].items()},
+        )
+
+    # --- sessions (one per `labflow run` or `--resume`) -------------------------------------
+
+    def begin_session(self) -> int:
+        with self._tx():
+            cur = self.db.execute("INSERT INTO sessions (started) VALUES (?)", (time.time(),))
+        self.session = int(cur.lastrowid)
+        return self.session
+
+    def end_session(self, wall_s: float, sim_s: float, outcome: str) -> None:
+        with self._tx():
+            self.db.execute(
+                "UPDATE sessions SET wall_s = ?, sim_s = ?, outcome = ? WHERE id = ?",
+                (wall_s, sim_s, outcome, self.session),
+            )
+
+    def totals(self) -> tuple[float, float]:
+        """Wall and simulated seconds over every session of the run."""
+        wall, sim = self.db.execute(
+            "SELECT COALESCE(SUM(wall_s), 0), COALESCE(SUM(sim_s), 0) FROM sessions"
+        ).fetchone()
+        return float(wall), float(sim)
+
+    # --- films and targets ------------------------------------------------------------------
+
+    def record_films(self, batch: str, films: Sequence[Film]) -> None:
+        with self._tx():
+            for f in films:
+                self.db.execute(
+                    "INSERT OR IGNORE INTO films VALUES (?, ?, ?, ?, ?)",
+                    (batch, f.id, f.centroid[0], f.centroid[1], json.dumps(f.metadata)),
+                )
+
+    def films(self) -> list[dict[str, Any]]:
+        rows = self.db.execute("SELECT batch, id, cx, cy, metadata FROM films ORDER BY rowid")
+        return [
+            {"batch": b, "id": i, "cx": x, "cy": y, "metadata": json.loads(m)}
+            for b, i, x, y, m in rows
+        ]
+
+    def targets(self, batch: str) -> list[Target]:
+        rows = self.db.execute(
+            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? ORDER BY seq", (batch,)
+        )
+        return [Target(f, i, Pose(x, y, yaw)) for f, i, x, y, yaw in rows]
+
+    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]:
+        """Keep a batch's planned targets; if some were kept already, return those instead.
+
+        So a resumed run measures exactly the poses first planned, never a re-plan.
+        """
+        kept = self.targets(batch)
+        if kept:
+            return kept
+        with self._tx():
+            for seq, t in enumerate(targets):
+                self.db.execute(
+                    "INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (batch, seq, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg),
+                )
+        return list(targets)
+
+    # --- measurements -----------------------------------------------------------------------
+
+    def done(self, batch: str) -> set[tuple[str, int]]:
+        """(film, pose index) pairs with a committed measurement in ``batch``."""
+        rows = self.db.execute("SELECT film, idx FROM measurements WHERE batch = ?", (batch,))
+        return {(f, i) for f, i in rows}
+
+    def record(self, batch: str, m: Measurement) -> int:
+        """Commit one measurement with its arrays, in one transaction."""
+        with self._tx():
+            cur = self.db.execute(
+                "INSERT INTO measurements (batch, film, idx, x, y, yaw, status, valid, reason,"
+                " fields, t_sim, t_wall, session) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (
+                    batch,
+                    m.film,
+                    m.pose_index,
+                    m.pose.x,
+                    m.pose.y,
+                    m.pose.theta_deg,
+                    m.status,
+                    int(m.valid),
+                    m.reason,
+                    json.dumps(_jsonable(m.fields)),
+                    m.t_sim,
+                    m.t_wall,
+                    self.session,
+                ),
+            )
+            mid = int(cur.lastrowid)
+            for name, arr in m.arrays.items():
+                a = np.ascontiguousarray(arr)
+                self.db.execute(
+                    "INSERT INTO arrays VALUES (?, ?, ?, ?, ?)",
+                    (mid, name, a.dtype.str, json.dumps(a.shape), a.tobytes()),
+                )
+        return mid
+
+    def measurements(self, with_arrays: bool = False) -> Iterator[dict[str, Any]]:
+        rows = self.db.execute(
+            "SELECT id, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim "
+            "FROM measurements ORDER BY id"
+        ).fetchall()
+        for mid, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim in rows:
+            row = {
+                "id": mid,
+                "batch": batch,
+                "film": film,
+                "pose": idx,
+                "x_mm": x,
+                "y_mm": y,
+                "yaw_deg": yaw,
+                "status": status,
+                "valid": bool(valid),
+                "reason": reason or "",
+                "fields": json.loads(fields),
+                "t_sim": t_sim,
+            }
+            if with_arrays:
+                row["arrays"] = self.arrays(mid)
+            yield row
+
+    def arrays(self, measurement_id: int) -> dict[str, np.ndarray]:
+        rows = self.db.execute(
+            "SELECT name, dtype, shape, data FROM arrays WHERE measurement = ?", (measurement_id,)
+        )
+        return {
+            n: np.frombuffer(d, dtype=np.dtype(t)).reshape(json.loads(s)) for n, t, s, d in rows
+        }
+
+    def counts(self) -> dict[str, int]:
+        total, valid = self.db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(valid), 0) FROM measurements"
+        ).fetchone()
+        by_status = dict(
+            self.db.execute("SELECT status, COUNT(*) FROM measurements GROUP BY status")
+        )
+        films = self.db.execute("SELECT COUNT(*) FROM films").fetchone()[0]
+        return {
+            "measurements": int(total),
+            "valid": int(valid),
+            "films": int(films),
+            "skipped": int(by_status.get("skipped", 0)),
+            "flagged": int(by_status.get("flagged", 0)),
+            "failed": int(by_status.get("failed", 0)),
+        }
+
+    # --- export -----------------------------------------------------------------------------
+
+    def export_csv(self, out: str | Path) -> int:
+        """One row per measurement, with film metadata and the declared scalar fields."""
+        schema = self.schema()
+        meta = {(f["batch"], f["id"]): f["metadata"] for f in self.films()}
+        meta_keys = sorted({k for m in meta.values() for k in m})
+        field_keys = list(schema.fields)
+        header = ["batch", "film", "pose", "x_mm", "y_mm", "yaw_deg", "valid", "status", "reason"]
+        header += [k for k in meta_keys if k not in header]
+        header += [k for k in field_keys if k not in header]
+        n = 0
+        with open(out, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            for row in self.measurements():
+                film_meta = meta.get((row["batch"], row["film"]), {})
+                values = {**row, **film_meta, **row["fields"]}
+                w.writerow([_cell(values.get(k, "")) for k in header])
+                n += 1
+        return n
+
+    # --- internals --------------------------------------------------------------------------
+
+    def _tx(self) -> Any:
+        return _Transaction(self.db)
+
+
+class _Transaction:
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self.db = db
+
+    def __enter__(self) -> None:
+        self.db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type: Any, *_: Any) -> None:
+        self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+
+
+def _jsonable(fields: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in fields.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and v != v:  # NaN is not JSON; keep it as null
+            v = None
+        out[k] = v
+    return out
+
+
+def _cell(value: Any) -> Any:
+    if isinstance(value, bool):
+        return int(value)
+    return "" if value is None else value
+
+
+def open_existing(run_dir: str | Path) -> Store:
+    """Open a finished or stopped run's store; a clear error if there is none."""
+    path = Path(run_dir) / DB_NAME
+    if not path.is_file():
+        raise StoreError(f"{run_dir}: no labflow run here (missing {DB_NAME})")
+    return Store(run_dir)

@@ -1,0 +1,175 @@
+"""``labflow sim ACTION``: the simulated lab's command line.
+
+``sim`` is one command with sub-actions. Each action is an object with ``help``,
+``configure(parser)`` and ``run(args) -> int`` (the shape of ``labflow.protocols.Command``);
+add one by adding it to ``ACTIONS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from labflow.errors import UsageError
+
+_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+
+def add_world_args(p: argparse.ArgumentParser) -> None:
+    """Options every action shares: which slide, camera and look."""
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="slide seed (default: the config's, else 0)")
+    p.add_argument("--config", metavar="FILE", help="simulator config (YAML): slide, camera, look")
+    p.add_argument("--look", metavar="NAME", default=None,
+                   help="lighting and colours: a preset name or 'random'")
+
+
+def world(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The (Slide, SimCamera) the shared options describe; bad input is a UsageError."""
+    from labflow_sim.config import SimConfig, load_sim_config
+    from labflow_sim.render import SimCamera
+    from labflow_sim.slide import Slide
+
+    try:
+        cfg = load_sim_config(args.config) if args.config else SimConfig()
+        updates: dict[str, Any] = {}
+        if args.seed is not None:
+            updates["slide"] = cfg.slide.model_copy(update={"seed": args.seed})
+        if args.look is not None:
+            updates["look"] = args.look
+        if updates:
+            cfg = SimConfig.model_validate({**dict(cfg), **updates})
+    except ValueError as exc:
+        raise UsageError(_one_line(exc)) from None
+    try:
+        slide = Slide.generate(cfg.slide)
+    except ValueError as exc:  # a layout the films cannot fit, a gap off the grid
+        raise UsageError(f"slide: {_one_line(exc)}") from None
+    return slide, SimCamera(slide, cfg.camera, cfg.resolve_look(slide.config.seed))
+
+
+def _one_line(exc: Exception) -> str:
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        return f"{field}: {msg}" if field else msg
+    return str(exc).splitlines()[0]
+
+
+def _writable_dir(path: str, what: str) -> Path:
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{what} '{path}' exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create {what} '{path}': {exc.strerror}") from None
+    return p
+
+
+def _image_path(path: str | Path) -> Path:
+    p = Path(path)
+    if p.suffix.lower() not in _IMAGE_SUFFIXES:
+        raise UsageError(f"cannot write '{p}': use one of {', '.join(sorted(_IMAGE_SUFFIXES))}")
+    if not p.parent.is_dir():
+        raise UsageError(f"cannot write '{p}': no directory '{p.parent}'")
+    return p
+
+
+def _write_image(path: Path, image: Any) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(_image_path(path)), image):
+        raise UsageError(f"cannot write '{path}'")
+
+
+class RenderAction:
+    help = "render a camera frame of a simulated slide (and optionally dump its truth)"
+
+    def configure(self, p: argparse.ArgumentParser) -> None:
+        add_world_args(p)
+        p.add_argument("--out", required=True, metavar="FILE", help="image to write (.png, ...)")
+        p.add_argument("--truth", metavar="DIR", help="also write the slide's and camera's truth")
+        p.add_argument("--frame-seed", type=int, default=None, metavar="M",
+                       help="seed of the frame's noise and dust (default: the slide seed)")
+        p.add_argument("--clean", action="store_true",
+                       help="no lighting, dust, blur or noise: the bare scene")
+
+    def run(self, args: argparse.Namespace) -> int:
+        out = _image_path(args.out)  # checked before the slide is drawn
+        truth_dir = _writable_dir(args.truth, "truth directory") if args.truth else None
+        slide, camera = world(args)
+        frame = camera.frame(seed=args.frame_seed, noise=not args.clean)
+        _write_image(out, frame)
+        line = f"wrote {out} ({frame.shape[1]}x{frame.shape[0]}, {len(slide.films)} films"
+        if truth_dir is not None:
+            from labflow_sim.truth import dump_truth
+
+            dump_truth(slide, truth_dir, camera)
+            line += f"; truth in {truth_dir}"
+        print(line + ")")
+        return 0
+
+
+class FixturesAction:
+    help = "write calibration fixtures: checkerboard photos and image/robot point pairs"
+
+    def configure(self, p: argparse.ArgumentParser) -> None:
+        add_world_args(p)
+        p.add_argument("--out", required=True, metavar="DIR", help="directory to write into")
+        p.add_argument("--views", type=int, default=12, help="checkerboard photos (default 12)")
+        p.add_argument("--points", type=int, default=15, help="point pairs (default 15)")
+        p.add_argument("--noise-mm", type=float, default=0.05,
+                       help="robot-side noise of the point pairs (default 0.05)")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_sim.fixtures import checkerboard_views, point_pairs
+
+        if not 1 <= args.views <= 100:
+            raise UsageError(f"--views must be 1..100, not {args.views}")
+        if not 4 <= args.points <= 1000:
+            raise UsageError(f"--points must be 4..1000, not {args.points}")
+        if not args.noise_mm >= 0:
+            raise UsageError(f"--noise-mm must be >= 0, not {args.noise_mm}")
+        out = _writable_dir(args.out, "output directory")
+        slide, camera = world(args)
+        seed = slide.config.seed
+        try:
+            views = checkerboard_views(camera.model, args.views, seed=seed, look=camera.look)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        for i, view in enumerate(views):
+            _write_image(out / f"checkerboard_{i:02d}.png", view.image)
+        pairs = point_pairs(camera.model, args.points, args.noise_mm, seed=seed)
+        doc = {"pattern": [9, 6], "square_mm": 5.0, **pairs.as_dict()}
+        (out / "points.json").write_text(json.dumps(doc, indent=1))
+        (out / "camera.json").write_text(json.dumps(camera.model.truth(), indent=1))
+        print(f"wrote {len(views)} checkerboard photos, {args.points} point pairs and the "
+              f"camera truth to {out}")
+        return 0
+
+
+ACTIONS: dict[str, Any] = {"render": RenderAction(), "fixtures": FixturesAction()}
+
+
+class SimCommand:
+    """``labflow sim ACTION ...``; actions come from ``ACTIONS``."""
+
+    def __init__(self, actions: dict[str, Any] | None = None) -> None:
+        self.actions = ACTIONS if actions is None else actions
+        self.help = "the simulated lab: " + ", ".join(self.actions)
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        sub = parser.add_subparsers(dest="sim_action", metavar="ACTION", required=True)
+        for name, action in self.actions.items():
+            p = sub.add_parser(name, help=action.help, description=action.help)
+            action.configure(p)
+            p.set_defaults(sim_run=action.run)
+
+    def run(self, args: argparse.Namespace) -> int:
+        return int(args.sim_run(args) or 0)

@@ -1,0 +1,102 @@
+"""The simulator's truth on disk, for tests and benchmarks, and its event log.
+
+A truth directory holds:
+
+* ``slide.json``: the slide's config (enough to regenerate it) and every film's parameters,
+  with its polygon in the robot frame;
+* ``maps.npz``: the rasters (label, thickness_um, g_ph_S, g_dark_S, surface_z_mm) and the
+  raster frame (``origin_mm`` of cell (0, 0)'s centre, ``mm_per_px``);
+* ``camera.json`` and ``labels.png`` (16-bit film labels in the camera's frame), when a camera
+  is given;
+* ``events.jsonl``: what happened to the slide (damage, injected faults), one JSON per line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from labflow_sim.slide import Slide, SlideConfig
+
+
+def label_checksum(slide: Slide) -> str:
+    return hashlib.sha256(slide.maps.label.tobytes()).hexdigest()[:16]
+
+
+def dump_truth(slide: Slide, out_dir: str | Path, camera: Any = None) -> Path:
+    """Write the slide's truth (and, given a ``SimCamera``, the camera's) to ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    m = slide.maps
+    doc = {
+        "config": slide.config.model_dump(mode="json"),
+        "frame": "robot: X, Y in mm aligned with image x right, y down; Z in mm, up",
+        "glass_mm": list(slide.glass_mm),
+        "surface": {
+            "z0_mm": slide.surface.z0,
+            "slope_mm": list(slide.surface.slope),
+            "bow_mm": slide.surface.bow,
+            "p2p_mm": slide.surface.p2p_mm,
+        },
+        "label_checksum": label_checksum(slide),
+        "films": [f.summary() for f in slide.films],
+        "damage": [e.__dict__ for e in slide.damage],
+    }
+    (out / "slide.json").write_text(json.dumps(doc, indent=1))
+    film = m.label > 0
+    dark = np.concatenate([[0.0], [f.dark_ratio for f in slide.films]])[m.label]
+    pts = m.cell_centers(slice(0, m.shape[0]), slice(0, m.shape[1]))
+    np.savez_compressed(
+        out / "maps.npz",
+        label=m.label,
+        thickness_um=m.thickness_um,
+        g_ph_S=np.where(film, m.g_ph_s, 0).astype(np.float32),
+        g_dark_S=np.where(film, m.g_ph_s * dark, 0).astype(np.float32),
+        surface_z_mm=slide.surface.z(pts[..., 0], pts[..., 1]).astype(np.float32),
+        origin_mm=np.array(m.frame.origin),
+        mm_per_px=np.array(m.frame.mm_per_px),
+    )
+    if camera is not None:
+        import cv2
+
+        (out / "camera.json").write_text(json.dumps(camera.model.truth(), indent=1))
+        cv2.imwrite(str(out / "labels.png"), camera.label_image())
+    return out
+
+
+def load_slide(truth_dir: str | Path) -> Slide:
+    """Regenerate the slide a truth directory describes, and check it is the same slide."""
+    path = Path(truth_dir) / "slide.json"
+    try:
+        doc = json.loads(path.read_text())
+        config = SlideConfig.model_validate(doc["config"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{path}: not a slide truth file ({exc})") from None
+    slide = Slide.generate(config)
+    if label_checksum(slide) != doc.get("label_checksum"):
+        raise ValueError(f"{path}: this version of the simulator draws a different slide")
+    return slide
+
+
+class TruthLog:
+    """Append-only event log: kept in memory, and flushed to ``events.jsonl`` when given a path.
+
+    The simulated devices record here what a real bench would never tell you: damage done to
+    a film, faults injected on a wire.
+    """
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.events: list[dict[str, Any]] = []
+        self.path = Path(path) if path else None
+
+    def record(self, kind: str, t_sim: float, **data: Any) -> dict[str, Any]:
+        event = {"kind": kind, "t_sim": t_sim, **data}
+        self.events.append(event)
+        if self.path:
+            with self.path.open("a") as fh:
+                fh.write(json.dumps(event) + "\n")
+        return event

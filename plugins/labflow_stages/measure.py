@@ -1,0 +1,105 @@
+"""The `measure` stage: visit every planned target with the recipe's end effector.
+
+Before touchdown each pose is checked with the core contact check against its film's region
+and the contacts already accepted on that film; a pose that fails is never touched and is
+stored as skipped with its reason. Targets with a committed measurement (a resumed run) are
+skipped without moving.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+from labflow.geometry import Pose, check_contact
+from labflow.protocols import Film, FilmSet, Measurement, Plan, Target
+
+
+class MeasureParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class MeasureStage:
+    """Consumes :class:`FilmSet` and :class:`Plan` items; emits each stored Measurement."""
+
+    Params = MeasureParams
+
+    def describe(self, graph: Any) -> str:
+        eff = graph.recipe.effector
+        return f"each target with {eff.plugin}" if eff else "no effector declared"
+
+    def estimate_s(self, graph: Any) -> float | None:
+        per_contact = graph.effector_estimate_s()
+        count = getattr(graph, "planned_contacts", None)
+        if per_contact is None or not count:
+            return None
+        return per_contact * count
+
+    async def run(
+        self,
+        ctx: Any,
+        inbox: AsyncIterator[Any] | None,
+        emit: Callable[[Any], Awaitable[None]],
+    ) -> None:
+        if ctx.effector is None:
+            raise ValueError("the measure stage needs an 'effector' in the recipe")
+        if inbox is None:
+            raise ValueError("the measure stage needs an upstream stage that plans targets")
+        films: dict[tuple[str, str], Film] = {}
+        async for item in inbox:
+            if isinstance(item, FilmSet):
+                ctx.record_films(item.batch, item.films)
+                films.update({(item.batch, f.id): f for f in item.films})
+            elif isinstance(item, Plan):
+                ctx.record_films(item.batch, item.films)
+                films.update({(item.batch, f.id): f for f in item.films})
+                await self._measure_plan(ctx, item, films, emit)
+
+    async def _measure_plan(
+        self,
+        ctx: Any,
+        plan: Plan,
+        films: dict[tuple[str, str], Film],
+        emit: Callable[[Any], Awaitable[None]],
+    ) -> None:
+        targets = ctx.record_targets(plan.batch, plan.targets)
+        done = ctx.done(plan.batch)
+        ctx.add_total(len(targets) - len(done))
+        rules = getattr(ctx.effector, "rules", None)
+        accepted: dict[str, list[Pose]] = {}
+        for target in targets:
+            film = films.get((plan.batch, target.film))
+            # Judged for every target, done or not, so a resumed run accepts the same poses.
+            refusal = _refusal(target, film, accepted, rules)
+            if (target.film, target.index) in done:
+                continue
+            await ctx.checkpoint()
+            if refusal:
+                m = Measurement(
+                    film=target.film,
+                    pose_index=target.index,
+                    pose=target.pose,
+                    status="skipped",
+                    valid=False,
+                    reason=refusal,
+                )
+            else:
+                m = await ctx.effector.measure(film, target.pose, target.index)
+            await ctx.record(plan.batch, m)
+            await emit(m)
+
+
+def _refusal(target: Target, film: Film | None, accepted: dict[str, list[Pose]], rules: Any) -> str:
+    """'' when the pose may be touched, else the reason it must not be."""
+    if film is None:
+        return f"film '{target.film}' is not known"
+    if rules is None:
+        return ""
+    others = accepted.setdefault(target.film, [])
+    verdict = check_contact(target.pose, film.region, others, rules)
+    if verdict:
+        others.append(target.pose)
+        return ""
+    return verdict.reason

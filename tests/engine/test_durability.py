@@ -1,0 +1,157 @@
+"""Runs as a user starts them, in subprocesses: kill -9, SIGINT, resume, time scales, export."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = (ROOT / "recipes" / "demo.yaml").read_text()
+
+
+def demo_variant(tmp_path: Path, rows: int, cols: int, name: str = "demo.yaml") -> Path:
+    """The demo recipe on a smaller grid (same devices, effector and stages)."""
+    text = DEMO.replace("grid: {rows: 5, cols: 8,", f"grid: {{rows: {rows}, cols: {cols},")
+    assert text != DEMO
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def labflow(*args: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "labflow", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **(env or {})},
+        **kw,
+    )
+
+
+def committed(run_dir: Path) -> set[tuple[str, int]]:
+    db_path = run_dir / "store.sqlite"
+    if not db_path.exists():
+        return set()
+    db = sqlite3.connect(db_path)
+    try:
+        rows = db.execute("SELECT film, idx FROM measurements").fetchall()
+    except sqlite3.OperationalError:  # killed before the schema was written
+        rows = []
+    db.close()
+    return {(f, i) for f, i in rows}
+
+
+def wait_for_rows(proc: subprocess.Popen, run_dir: Path, at_least: int, timeout: float = 60):
+    deadline = time.monotonic() + timeout
+    while len(committed(run_dir)) < at_least:
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended early: {proc.stderr.read()}")
+        assert time.monotonic() < deadline, "the run made no progress"
+        time.sleep(0.05)
+
+
+def test_kill_minus_nine_then_resume_measures_every_pose_exactly_once(tmp_path):
+    recipe = demo_variant(tmp_path, 3, 4)  # 12 films x 6 poses
+    run_dir = tmp_path / "run"
+    expected = {(f"{r}{c}", i) for r in "ABC" for c in range(1, 5) for i in range(6)}
+    seen: set[tuple[str, int]] = set()
+    # Kill at several moments: before anything is committed, then after growing counts.
+    for rows_before_kill in [0, 5, 20, 41]:
+        args = ["run", str(recipe), "--time-scale", "200"]
+        # A run killed before it made its directory is started afresh, as a user would.
+        args += ["--resume" if run_dir.exists() else "--out", str(run_dir)]
+        proc = labflow(*args)
+        if rows_before_kill:
+            wait_for_rows(proc, run_dir, rows_before_kill)
+        else:
+            time.sleep(0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        now = committed(run_dir)
+        assert seen <= now, "a committed measurement was lost"
+        seen = now
+    final = labflow("run", str(recipe), "--time-scale", "1000", "--resume", str(run_dir))
+    out, err = final.communicate(timeout=120)
+    assert final.returncode == 0, err
+    db = sqlite3.connect(run_dir / "store.sqlite")
+    pairs = db.execute("SELECT film, idx FROM measurements").fetchall()
+    assert len(pairs) == len(expected) and set(pairs) == expected
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["measurements"] == 72 and summary["films"] == 12
+    assert summary["state"] == "finished"
+
+
+def test_sigint_without_a_terminal_makes_safe_and_stops_resumably(tmp_path):
+    recipe = demo_variant(tmp_path, 2, 4)
+    run_dir = tmp_path / "run"
+    safe_log = tmp_path / "safe.log"
+    env = {"LABFLOW_TEST_SAFE_LOG": str(safe_log)}
+    proc = labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "100", env=env)
+    wait_for_rows(proc, run_dir, 3)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 3, err
+    assert "stopped safely" in err and "--resume" in err
+    assert safe_log.read_text().split() == ["stopped"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["state"] == "stopped" and 3 <= summary["measurements"] < 48
+    resumed = labflow("run", str(recipe), "--resume", str(run_dir), "--time-scale", "1000", env=env)
+    out, err = resumed.communicate(timeout=120)
+    assert resumed.returncode == 0, err
+    assert json.loads((run_dir / "summary.json").read_text())["measurements"] == 48
+    assert safe_log.read_text().split() == ["stopped", "finished"]
+
+
+def test_simulated_duration_is_the_same_at_time_scales_10_and_1000(tmp_path):
+    recipe = demo_variant(tmp_path, 2, 2)  # 24 contacts, ~50 simulated seconds
+    sims = []
+    for scale in ("10", "1000"):
+        run_dir = tmp_path / f"run{scale}"
+        proc = labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", scale)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+        sims.append(json.loads((run_dir / "summary.json").read_text())["sim_s"])
+    assert sims[0] > 30
+    assert sims[1] == pytest.approx(sims[0], rel=0.01)
+
+
+def test_resume_refuses_a_changed_recipe_unless_forced(tmp_path):
+    recipe = demo_variant(tmp_path, 1, 2)
+    run_dir = tmp_path / "run"
+    proc = labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "1e6")
+    assert proc.wait(timeout=60) == 0
+    changed = demo_variant(tmp_path, 1, 2, "changed.yaml")
+    changed.write_text(changed.read_text().replace("seed: 1", "seed: 2"))
+    proc = labflow("run", str(changed), "--resume", str(run_dir))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "recipe changed" in err and len(err.strip().splitlines()) == 1
+    proc = labflow("run", str(changed), "--resume", str(run_dir), "--force")
+    assert proc.wait(timeout=60) == 0
+
+
+def test_export_writes_one_row_per_measurement_with_metadata_and_fields(tmp_path):
+    recipe = demo_variant(tmp_path, 1, 3)
+    run_dir = tmp_path / "run"
+    assert labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "1e6").wait(60) == 0
+    out_csv = tmp_path / "out.csv"
+    proc = labflow("export", str(run_dir), "--out", str(out_csv))
+    assert proc.wait(timeout=60) == 0
+    rows = list(csv.DictReader(out_csv.open()))
+    assert len(rows) == 18
+    for col in ("film", "pose", "x_mm", "y_mm", "yaw_deg", "valid", "composition", "reading"):
+        assert col in rows[0]
+    assert {r["composition"] for r in rows} == {"0.0", "0.5", "1.0"}
+    assert all(0.4 < float(r["reading"]) < 1.6 for r in rows)
+    bad = labflow("export", str(tmp_path / "nothing"), "--out", str(out_csv))
+    _, err = bad.communicate(timeout=60)
+    assert bad.returncode == 1 and "no labflow run here" in err

@@ -448,7 +448,11 @@ class Engine:
         self.state = State.PAUSED
         await self.make_safe("pause")
         if self.on_pause is not None:
-            choice = await self.on_pause()
+            self.progress.suspend()
+            try:
+                choice = await self.on_pause()
+            finally:
+                self.progress.resume()
         else:
             self._resume.clear()
             await self._resume.wait()

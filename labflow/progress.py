@@ -60,6 +60,15 @@ class Progress:
         eta_wall = left * wall / max(self.done, 1)
         return f"{rate:6.0f}/h  ETA {_hms(eta_sim)} sim, {_hms(eta_wall)} wall"
 
+    def suspend(self) -> None:
+        """Stop drawing (e.g. while a prompt waits for the user); :meth:`resume` draws again."""
+        if self._bar:
+            self._bar.stop()
+
+    def resume(self) -> None:
+        if self._bar:
+            self._bar.start()
+
     def stop(self) -> None:
         if self._bar:
             self._bar.stop()

@@ -96,7 +96,9 @@ async def _run_with_signals(engine: Engine, interactive: bool) -> Outcome:
         nonlocal presses
         presses += 1
         if interactive and presses == 1 and engine.state is State.RUNNING:
+            engine.progress.suspend()
             print("\nlabflow: pausing at the next safe point (Ctrl-C again stops)", file=sys.stderr)
+            engine.progress.resume()
             engine.request_pause()
         else:
             engine.stop_now()

@@ -162,6 +162,29 @@ class PolygonRegion:
         return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+def sample_bilinear(
+    raster: np.ndarray, frame: PixelFrame, pts: np.ndarray, outside: float = 0.0
+) -> np.ndarray:
+    """Bilinear read of a 2-D raster placed by ``frame`` at points (..., 2) in the frame's units.
+
+    Points more than half a pixel beyond the raster read as ``outside``.
+    """
+    px = frame.to_px(pts)
+    h, w = raster.shape
+    x, y = px[..., 0], px[..., 1]
+    x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+    fx, fy = np.clip(x - x0, 0.0, 1.0), np.clip(y - y0, 0.0, 1.0)
+    val = (
+        raster[y0, x0] * (1 - fx) * (1 - fy)
+        + raster[y0, x0 + 1] * fx * (1 - fy)
+        + raster[y0 + 1, x0] * (1 - fx) * fy
+        + raster[y0 + 1, x0 + 1] * fx * fy
+    )
+    off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
+    return np.where(off, outside, val)
+
+
 class MaskRegion:
     """A binary mask placed in a frame; distances come from a signed distance field.
 
@@ -185,21 +208,7 @@ class MaskRegion:
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
         """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""
-        px = self.frame.to_px(pts)
-        h, w = self._sdf.shape
-        x, y = px[..., 0], px[..., 1]
-        x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
-        y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
-        fx, fy = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
-        s = self._sdf
-        val = (
-            s[y0, x0] * (1 - fx) * (1 - fy)
-            + s[y0, x0 + 1] * fx * (1 - fy)
-            + s[y0 + 1, x0] * (1 - fx) * fy
-            + s[y0 + 1, x0 + 1] * fx * fy
-        )
-        off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
-        return np.where(off, -np.inf, val * self.frame.mm_per_px)
+        return sample_bilinear(self._sdf, self.frame, pts, outside=-np.inf) * self.frame.mm_per_px
 
     def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
         a, b = np.asarray(a, float), np.asarray(b, float)

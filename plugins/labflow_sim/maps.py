@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from labflow.geometry import PixelFrame
+from labflow.geometry import PixelFrame, sample_bilinear
 from labflow_sim.films import RANGES, FilmTruth
 
 # How far beyond its edge a film's G_ph field is extended, so that bilinear reads at the very
@@ -166,20 +166,7 @@ def rasterise(
 
 def bilinear(field: np.ndarray, frame: PixelFrame, pts: np.ndarray) -> np.ndarray:
     """Bilinear read of a raster at mm points (..., 2); 0 outside the raster."""
-    px = frame.to_px(pts)
-    h, w = field.shape
-    x, y = px[..., 0], px[..., 1]
-    x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
-    y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
-    fx, fy = np.clip(x - x0, 0.0, 1.0), np.clip(y - y0, 0.0, 1.0)
-    val = (
-        field[y0, x0] * (1 - fx) * (1 - fy)
-        + field[y0, x0 + 1] * fx * (1 - fy)
-        + field[y0 + 1, x0] * (1 - fx) * fy
-        + field[y0 + 1, x0 + 1] * fx * fy
-    )
-    off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
-    return np.where(off, 0.0, val)
+    return sample_bilinear(field, frame, pts, outside=0.0)
 
 
 def raster_shape(size_mm: tuple[float, float], res: float) -> tuple[int, int]:

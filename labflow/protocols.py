@@ -159,6 +159,28 @@ class Motion(Protocol):
     async def stop(self) -> None: ...
 
 
+@dataclass(frozen=True)
+class Contact:
+    """The outcome of a touchdown: made (at ``z_mm``), or failed with a reason."""
+
+    ok: bool
+    z_mm: float = float("nan")
+    overtravel_mm: float = 0.0
+    attempts: int = 1
+    reason: str = ""
+
+
+@runtime_checkable
+class ContactMotion(Motion, Protocol):
+    """A positioner that can also put its end effector on the surface and lift it again.
+
+    ``touchdown()`` is only called after ``move_to`` to a validated pose has completed.
+    """
+
+    async def touchdown(self) -> Contact: ...
+    async def lift(self) -> None: ...
+
+
 @runtime_checkable
 class SourceMeter(Protocol):
     """Sources a voltage and measures a current."""

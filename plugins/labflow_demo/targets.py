@@ -71,5 +71,4 @@ class DemoTargets:
         for r in sorted(rows):  # serpentine: alternate direction row by row
             order += rows[r] if r % 2 == 0 else rows[r][::-1]
         targets = [Target(f.id, i, p) for f in order for i, p in enumerate(self.poses(f))]
-        await ctx.publish("plan", targets=targets)
         await emit(Plan(targets, Pose(0.0, 0.0, 0.0), films=films))

@@ -50,12 +50,21 @@ class MeasureStage:
         films: dict[tuple[str, str], Film] = {}
         async for item in inbox:
             if isinstance(item, FilmSet):
-                ctx.record_films(item.batch, item.films)
-                films.update({(item.batch, f.id): f for f in item.films})
+                await self._add_films(ctx, item.batch, item.films, item.image, films)
             elif isinstance(item, Plan):
-                ctx.record_films(item.batch, item.films)
-                films.update({(item.batch, f.id): f for f in item.films})
+                if item.films:
+                    await self._add_films(ctx, item.batch, item.films, None, films)
                 await self._measure_plan(ctx, item, films, emit)
+
+    async def _add_films(
+        self, ctx: Any, batch: str, new: list[Film], image: Any, films: dict[tuple[str, str], Film]
+    ) -> None:
+        fresh = [f for f in new if (batch, f.id) not in films]
+        if not fresh:
+            return
+        ctx.record_films(batch, fresh)
+        films.update({(batch, f.id): f for f in fresh})
+        await ctx.publish("films", batch=batch, films=fresh, image=image)
 
     async def _measure_plan(
         self,
@@ -68,6 +77,13 @@ class MeasureStage:
         done = ctx.done(plan.batch)
         ctx.add_total(len(targets) - len(done))
         rules = getattr(ctx.effector, "rules", None)
+        await ctx.publish(
+            "plan",
+            batch=plan.batch,
+            targets=targets,
+            start=plan.start,
+            contact_mm=rules.probe_length if rules else None,
+        )
         accepted: dict[str, list[Pose]] = {}
         for target in targets:
             film = films.get((plan.batch, target.film))

@@ -1,0 +1,91 @@
+"""The Rerun sink writes a recording that reads back with the expected entities."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from rerun.chunk import RrdReader
+
+from labflow.geometry import Pose
+from labflow.protocols import ArraySpec, Event, FieldSpec, Measurement, MeasurementSchema, RunInfo
+from labflow_rerun.sink import RerunSink
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def rows_by_entity(path: Path) -> dict[str, int]:
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def test_a_demo_run_records_films_contacts_path_values_and_trend(tmp_path):
+    text = (ROOT / "recipes" / "demo.yaml").read_text()
+    text = text.replace("grid: {rows: 5, cols: 8,", "grid: {rows: 2, cols: 3,")
+    text += "stream:\n  sinks:\n    - {plugin: rerun, params: {trend_key: composition}}\n"
+    recipe = tmp_path / "demo.yaml"
+    recipe.write_text(text)
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "labflow",
+            "run",
+            str(recipe),
+            "--out",
+            str(run_dir),
+            "--time-scale",
+            "1e6",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = rows_by_entity(run_dir / "run.rrd")
+    films = [f"{r}{c}" for r in "AB" for c in (1, 2, 3)]
+    assert {f"/slide/0/films/{f}" for f in films} <= set(rows)
+    contacts = [p for p in rows if p.startswith("/slide/0/contacts/")]
+    assert len(contacts) == 36
+    assert all(rows[p] == 2 for p in contacts)  # drawn planned, then redrawn measured
+    assert rows["/slide/0/path"] == 1
+    assert rows["/values/reading"] == 36 and rows["/slide/0/probe"] == 36
+    assert {f"/trend/medians/{f}" for f in films} <= set(rows)
+
+
+def test_curves_are_logged_against_the_x_array(tmp_path):
+    schema = MeasurementSchema(
+        fields={"slope": FieldSpec("float")},
+        arrays={"voltage": ArraySpec("V"), "current": ArraySpec("A")},
+    )
+    sink = RerunSink(RunInfo(tmp_path, "t", 0, schema), x_array="voltage")
+    v = np.linspace(-40, 40, 40)
+    for i in range(3):
+        m = Measurement(
+            "F1",
+            i,
+            Pose(1.0, 2.0, 10.0),
+            "measured",
+            True,
+            fields={"slope": 1e-7 * (i + 1)},
+            arrays={"voltage": v, "current": 1e-7 * (i + 1) * v},
+        )
+        sink.handle(Event("measurement", {"batch": "0", "measurement": m}, t_sim=float(i)))
+    sink.close()
+    rows = rows_by_entity(tmp_path / "run.rrd")
+    for i in range(3):
+        assert rows[f"/curves/current/0/F1/{i}"] == 40
+    assert rows["/values/slope"] == 3
+    assert "/curves/voltage/0/F1/0" not in rows  # the x array is the axis, not a curve
+
+
+def test_a_resumed_run_writes_a_second_recording_beside_the_first(tmp_path):
+    schema = MeasurementSchema(fields={"x": FieldSpec("float")})
+    for _ in range(2):
+        RerunSink(RunInfo(tmp_path, "t", 0, schema)).close()
+    assert (tmp_path / "run.rrd").exists() and (tmp_path / "run-2.rrd").exists()

@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -23,8 +25,12 @@ class Terminal:
     def __init__(self, args: list[str], env: dict[str, str]) -> None:
         self.master, slave = pty.openpty()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "labflow", *args], stdin=slave, stdout=slave, stderr=slave,
-            env={**os.environ, **env, "COLUMNS": "120"}, start_new_session=True,
+            [sys.executable, "-m", "labflow", *args],
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env={**os.environ, **env, "COLUMNS": "120"},
+            start_new_session=True,
         )
         os.close(slave)
         self.screen = b""
@@ -76,10 +82,24 @@ def rows(run_dir: Path) -> int:
         return 0
 
 
-def start(tmp_path: Path) -> tuple[Terminal, Path, Path]:
+@pytest.fixture
+def terminals():
+    """Every terminal run a test starts is killed at the end, whatever the test's outcome."""
+    started: list[Terminal] = []
+    yield started
+    for term in started:
+        if term.proc.poll() is None:
+            term.proc.kill()
+            term.proc.wait()
+
+
+def start(tmp_path: Path, terminals: list) -> tuple[Terminal, Path, Path]:
     run_dir, safe_log = tmp_path / "run", tmp_path / "safe.log"
-    term = Terminal(["run", str(small_demo(tmp_path)), "--out", str(run_dir), "--time-scale",
-                     "40"], {"LABFLOW_TEST_SAFE_LOG": str(safe_log)})
+    term = Terminal(
+        ["run", str(small_demo(tmp_path)), "--out", str(run_dir), "--time-scale", "40"],
+        {"LABFLOW_TEST_SAFE_LOG": str(safe_log)},
+    )
+    terminals.append(term)
     deadline = time.monotonic() + 60
     while rows(run_dir) < 3:
         assert time.monotonic() < deadline and term.proc.poll() is None
@@ -87,8 +107,8 @@ def start(tmp_path: Path) -> tuple[Terminal, Path, Path]:
     return term, run_dir, safe_log
 
 
-def test_first_ctrl_c_pauses_makes_safe_and_resumes_on_request(tmp_path):
-    term, run_dir, safe_log = start(tmp_path)
+def test_first_ctrl_c_pauses_makes_safe_and_resumes_on_request(tmp_path, terminals):
+    term, run_dir, safe_log = start(tmp_path, terminals)
     term.interrupt()
     term.read_until("[r]esume or [s]top?")
     assert safe_log.read_text().split() == ["pause"]
@@ -103,8 +123,8 @@ def test_first_ctrl_c_pauses_makes_safe_and_resumes_on_request(tmp_path):
     assert b"measuring" in term.screen  # the progress bar was drawn on the terminal
 
 
-def test_second_ctrl_c_stops_at_once_after_making_safe(tmp_path):
-    term, run_dir, safe_log = start(tmp_path)
+def test_second_ctrl_c_stops_at_once_after_making_safe(tmp_path, terminals):
+    term, run_dir, safe_log = start(tmp_path, terminals)
     term.interrupt()
     term.read_until("[r]esume or [s]top?")
     term.interrupt()

@@ -1,14 +1,26 @@
-"""The simulated lab: slide physics, camera and calibration fixtures.
+"""The simulated lab: slide physics, camera, calibration fixtures and wire-level devices.
 
 Modules: ``slide`` (the slide model and its fast physics queries), ``films``/``outline``/
 ``maps`` (what a film is, its shape, its rasterised fields), ``truth`` (dump and event log),
 ``head`` (where the probe's tips land), ``camera`` (lens and pose), ``render`` (image
 formation and looks), ``fixtures`` (checkerboards, point pairs), ``cli`` (``labflow sim``).
+
+Part 2, the devices: ``wire`` (ptys with line faults), ``faults`` (the faults section),
+``gantry`` (motion and contact), ``marlin`` (the G-code firmware), ``scpi`` and ``keithley``
+(the source meter over TCP), ``leds`` (the LED board), ``gauge`` (the profilometer), ``lab``
+(all of it as the ``sim-lab`` device) and ``serve`` (``labflow sim serve``).
 """
 
 from __future__ import annotations
 
 from labflow import hookimpl
+
+
+@hookimpl
+def labflow_register_devices() -> dict:
+    from labflow_sim.lab import SimCameraDevice, make_lab
+
+    return {"sim-lab": make_lab, "sim-camera": SimCameraDevice}
 
 
 @hookimpl
@@ -20,6 +32,6 @@ def labflow_register_commands() -> dict:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict:
-    from labflow_sim.bench import SimBenchmark
+    from labflow_sim.bench import SimBenchmark, WireBenchmark
 
-    return {"sim": SimBenchmark()}
+    return {"sim": SimBenchmark(), "sim-wire": WireBenchmark()}

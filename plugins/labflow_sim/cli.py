@@ -26,11 +26,9 @@ def add_world_args(p: argparse.ArgumentParser) -> None:
                    help="lighting and colours: a preset name or 'random'")
 
 
-def world(args: argparse.Namespace) -> tuple[Any, Any]:
-    """The (Slide, SimCamera) the shared options describe; bad input is a UsageError."""
+def sim_config(args: argparse.Namespace) -> Any:
+    """The ``SimConfig`` the shared options describe; bad input is a UsageError."""
     from labflow_sim.config import SimConfig, load_sim_config
-    from labflow_sim.render import SimCamera
-    from labflow_sim.slide import Slide
 
     try:
         cfg = load_sim_config(args.config) if args.config else SimConfig()
@@ -43,6 +41,15 @@ def world(args: argparse.Namespace) -> tuple[Any, Any]:
             cfg = SimConfig.model_validate({**dict(cfg), **updates})
     except ValueError as exc:
         raise UsageError(_one_line(exc)) from None
+    return cfg
+
+
+def world(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The (Slide, SimCamera) the shared options describe; bad input is a UsageError."""
+    from labflow_sim.render import SimCamera
+    from labflow_sim.slide import Slide
+
+    cfg = sim_config(args)
     try:
         slide = Slide.generate(cfg.slide)
     except ValueError as exc:  # a layout the films cannot fit, a gap off the grid
@@ -154,7 +161,27 @@ class FixturesAction:
         return 0
 
 
-ACTIONS: dict[str, Any] = {"render": RenderAction(), "fixtures": FixturesAction()}
+class ServeAction:
+    help = "start every simulated device, print their addresses as JSON, serve until stopped"
+
+    def configure(self, p: argparse.ArgumentParser) -> None:
+        add_world_args(p)
+        p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                       help="simulated seconds per wall second (default 1: real time)")
+        p.add_argument("--truth", metavar="DIR",
+                       help="keep the truth (slide, maps, events.jsonl) here")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_sim.serve import serve
+
+        if not args.time_scale > 0:
+            raise UsageError(f"--time-scale must be positive, not {args.time_scale}")
+        truth = _writable_dir(args.truth, "truth directory") if args.truth else None
+        return serve(sim_config(args), args.time_scale, truth)
+
+
+ACTIONS: dict[str, Any] = {"render": RenderAction(), "fixtures": FixturesAction(),
+                           "serve": ServeAction()}
 
 
 class SimCommand:

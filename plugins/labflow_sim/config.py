@@ -4,8 +4,12 @@
     camera: {noise_sigma: 1.5, tilt_deg: [1.0, -0.5]}
     look:   dim            # a preset name (render.LOOKS), "random", or a mapping of Look fields
     head:   {r0_mm: 25.0, probe_mm: 4.5}
-
-Later parts of the simulator (devices, faults) add their own sections here.
+    marlin: {planner_blocks: 4, z: {speed: 10, accel: 100}}      # marlin.MarlinConfig
+    keithley: {model: "2400", message_s: 0.002}                 # keithley.KeithleyConfig
+    leds:   {channels: 4, tau_s: 0.3}                           # leds.LedConfig
+    profilometer: {range_mm: 1.0}                               # gauge.GaugeConfig
+    faults: {rates: {marlin: {corrupt: 0.01}},                  # faults.FaultsConfig
+             events: [{device: marlin, kind: disconnect, at_s: 60, duration_s: 2}]}
 """
 
 from __future__ import annotations
@@ -16,6 +20,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from labflow_sim.camera import CameraConfig
+from labflow_sim.faults import FaultsConfig
+from labflow_sim.gauge import GaugeConfig
+from labflow_sim.keithley import KeithleyConfig
+from labflow_sim.leds import LedConfig
+from labflow_sim.marlin import MarlinConfig
 from labflow_sim.render import LOOKS, Look, random_look
 from labflow_sim.slide import SlideConfig
 
@@ -34,6 +43,11 @@ class SimConfig(BaseModel):
     camera: CameraConfig = Field(default_factory=CameraConfig)
     look: str | Look = "default"
     head: HeadConfig = Field(default_factory=HeadConfig)
+    marlin: MarlinConfig = Field(default_factory=MarlinConfig)
+    keithley: KeithleyConfig = Field(default_factory=KeithleyConfig)
+    leds: LedConfig = Field(default_factory=LedConfig)
+    profilometer: GaugeConfig = Field(default_factory=GaugeConfig)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
 
     @field_validator("look")
     @classmethod

@@ -27,11 +27,13 @@ def label_checksum(slide: Slide) -> str:
     return hashlib.sha256(slide.maps.label.tobytes()).hexdigest()[:16]
 
 
-def dump_truth(slide: Slide, out_dir: str | Path, camera: Any = None) -> Path:
-    """Write the slide's truth (and, given a ``SimCamera``, the camera's) to ``out_dir``."""
+def dump_truth(slide: Slide, out_dir: str | Path, camera: Any = None, maps: bool = True) -> Path:
+    """Write the slide's truth (and, given a ``SimCamera``, the camera's) to ``out_dir``.
+
+    ``maps=False`` leaves out ``maps.npz`` (about 2 s to compress for the default slide).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    m = slide.maps
     doc = {
         "config": slide.config.model_dump(mode="json"),
         "frame": "robot: X, Y in mm aligned with image x right, y down; Z in mm, up",
@@ -47,6 +49,18 @@ def dump_truth(slide: Slide, out_dir: str | Path, camera: Any = None) -> Path:
         "damage": [e.__dict__ for e in slide.damage],
     }
     (out / "slide.json").write_text(json.dumps(doc, indent=1))
+    if maps:
+        _dump_maps(slide, out)
+    if camera is not None:
+        import cv2
+
+        (out / "camera.json").write_text(json.dumps(camera.model.truth(), indent=1))
+        cv2.imwrite(str(out / "labels.png"), camera.label_image())
+    return out
+
+
+def _dump_maps(slide: Slide, out: Path) -> None:
+    m = slide.maps
     film = m.label > 0
     dark = np.concatenate([[0.0], [f.dark_ratio for f in slide.films]])[m.label]
     pts = m.cell_centers(slice(0, m.shape[0]), slice(0, m.shape[1]))
@@ -60,12 +74,6 @@ def dump_truth(slide: Slide, out_dir: str | Path, camera: Any = None) -> Path:
         origin_mm=np.array(m.frame.origin),
         mm_per_px=np.array(m.frame.mm_per_px),
     )
-    if camera is not None:
-        import cv2
-
-        (out / "camera.json").write_text(json.dumps(camera.model.truth(), indent=1))
-        cv2.imwrite(str(out / "labels.png"), camera.label_image())
-    return out
 
 
 def load_slide(truth_dir: str | Path) -> Slide:

@@ -1,0 +1,234 @@
+"""The simulated lab as one device: every simulator started on the running event loop.
+
+A recipe declares it first and points real drivers at its addresses::
+
+    devices:
+      lab:    {plugin: sim-lab, params: {seed: 3, faults: {rates: {marlin: {corrupt: 0.01}}}}}
+      motion: {plugin: marlin, params: {port: "${lab.marlin}"}}
+      smu:    {plugin: keithley, params: {resource: "${lab.keithley}"}}
+
+``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
+``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only) and ``truth``
+(the truth directory, with ``events.jsonl``). Tests and benchmarks reach the physics through
+``lab.slide``, ``lab.truth``, ``lab.gantry`` and the simulators themselves.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from labflow import clock
+from labflow.errors import UsageError
+from labflow_sim.config import SimConfig, load_sim_config
+from labflow_sim.faults import FaultPlan
+from labflow_sim.gantry import Gantry
+from labflow_sim.gauge import Gauge
+from labflow_sim.head import ProbeHead
+from labflow_sim.keithley import KeithleySim
+from labflow_sim.leds import LedBoard
+from labflow_sim.marlin import MarlinSim
+from labflow_sim.truth import TruthLog, dump_truth
+from labflow_sim.wire import PtyPort
+
+_CAMERAS: dict[str, Any] = {}  # sim://camera addresses of the labs open in this process
+
+
+def camera_at(address: str) -> Any:
+    """The ``SimCamera`` an open lab serves at ``address``."""
+    try:
+        return _CAMERAS[address]
+    except KeyError:
+        known = ", ".join(_CAMERAS) or "none is open"
+        raise UsageError(f"no simulated camera at '{address}' ({known})") from None
+
+
+class SimLab:
+    """Slide, truth log, gantry and the four wire simulators, opened and closed together."""
+
+    def __init__(self, config: SimConfig | None = None, truth_dir: str | Path | None = None,
+                 truth_maps: bool = True, truth_camera: bool = False,
+                 in_process: bool = True) -> None:
+        self.config = config or SimConfig()
+        self.truth_dir = Path(truth_dir) if truth_dir else None
+        self.truth_maps, self.truth_camera = truth_maps, truth_camera
+        self.in_process = in_process  # clients on this loop: hand them every byte at once
+        self.addresses: dict[str, str] = {}
+        self.ports: dict[str, PtyPort] = {}
+        self._dir: Path | None = None
+        self._open = False
+
+    # -- life cycle --
+
+    async def open(self) -> None:
+        from labflow_sim.render import SimCamera
+        from labflow_sim.slide import Slide
+
+        cfg = self.config
+        self._dir = Path(tempfile.mkdtemp(prefix="labflow-sim-"))
+        truth_dir = self.truth_dir or self._dir / "truth"
+        truth_dir.mkdir(parents=True, exist_ok=True)
+        (truth_dir / "events.jsonl").unlink(missing_ok=True)
+        self.slide = await asyncio.to_thread(Slide.generate, cfg.slide)
+        seed = self.slide.config.seed
+        self.camera = SimCamera(self.slide, cfg.camera, cfg.resolve_look(seed))
+        await asyncio.to_thread(dump_truth, self.slide, truth_dir,
+                                self.camera if self.truth_camera else None, self.truth_maps)
+        self.truth = TruthLog(truth_dir / "events.jsonl")
+        self.slide.log = self.truth
+        self.head = ProbeHead(cfg.head.r0_mm, cfg.head.probe_mm)
+        self.gantry = Gantry(self.slide, self.head, self.truth,
+                             cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm)
+        self.faults = FaultPlan(cfg.faults, self.truth, seed)
+
+        marlin_port = self._port("marlin")
+        self.marlin = MarlinSim(cfg.marlin, self.gantry, marlin_port.write_line,
+                                marlin_port.flush_input)
+        self._wire(marlin_port, self.marlin.on_line, self.marlin.halt, self.marlin.boot)
+        leds_port = self._port("leds")
+        self.leds = LedBoard(cfg.leds, leds_port.write_line, self.faults, self.truth)
+        self._wire(leds_port, self.leds.on_line, self.leds.unplugged, self.leds.start)
+        gauge_port = self._port("profilometer")
+        self.gauge = Gauge(cfg.profilometer, self.gantry, gauge_port.write_line, seed)
+        self._wire(gauge_port, self.gauge.on_line, self.gauge.unplugged, self.gauge.start)
+        self.keithley = KeithleySim(cfg.keithley, self.conductance, self.faults, self.truth, seed)
+        await self.keithley.start()
+
+        for port in self.ports.values():
+            port.open()
+        self.marlin.start()
+        self.leds.start()
+        self.gauge.start()
+        self.faults.start()
+        camera = next(a for a in ("sim://camera", *(f"sim://camera/{i}" for i in range(2, 99)))
+                      if a not in _CAMERAS)
+        _CAMERAS[camera] = self.camera
+        self.addresses = {
+            "marlin": str(marlin_port.link),
+            "keithley": self.keithley.resource,
+            "leds": str(leds_port.link),
+            "profilometer": str(gauge_port.link),
+            "camera": camera,
+            "truth": str(truth_dir),
+        }
+        self._open = True
+        self.truth.record("lab_open", clock.get().now(), seed=seed, addresses=self.addresses)
+
+    def _port(self, name: str) -> PtyPort:
+        assert self._dir is not None
+        port = PtyPort(name, self._dir / name, self.faults, on_line=lambda raw: None,
+                       sync_delivery=self.in_process)
+        self.ports[name] = port
+        return port
+
+    @staticmethod
+    def _wire(port: PtyPort, on_line: Any, on_unplug: Any, on_replug: Any) -> None:
+        port.on_line, port.on_unplug, port.on_replug = on_line, on_unplug, on_replug
+
+    async def close(self) -> None:
+        if not self._open:
+            return
+        self._open = False
+        self.faults.stop()
+        self.marlin.halt()
+        self.leds.stop_serving()
+        self.gauge.stop_serving()
+        for port in self.ports.values():
+            port.close()
+        await self.keithley.stop()
+        _CAMERAS.pop(self.addresses.get("camera", ""), None)
+        self.truth.record("lab_close", clock.get().now())
+        await asyncio.sleep(0)  # let the cancelled tasks finish
+        if self._dir is not None:  # the links, and the truth unless it was kept elsewhere
+            shutil.rmtree(self._dir, ignore_errors=True)
+
+    async def __aenter__(self) -> SimLab:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.close()
+
+    # -- physics the instruments share --
+
+    def conductance(self, t: float) -> float:
+        """Siemens between the probe's tips at loop time ``t``: 0 unless the circuit is closed."""
+        state = self.gantry.probe()
+        if not state.closed:
+            return 0.0
+        g_dark, g_ph = self.slide.conductance_along(state.a, state.b)
+        return float(g_dark + self.leds.illumination(t) * g_ph)
+
+    def events(self, kind: str | None = None) -> list[dict]:
+        """The truth log's events so far, optionally of one kind."""
+        return [e for e in self.truth.events if kind is None or e["kind"] == kind]
+
+
+# -- the device plugins ------------------------------------------------------------------------
+
+# The sim-lab plugin's params: any config section inline (each overrides the file's), plus:
+_SECTIONS = {name: (f.annotation | None, None) for name, f in SimConfig.model_fields.items()}
+LabParams = create_model(
+    "LabParams",
+    __config__=ConfigDict(extra="forbid"),
+    config=(str | None, Field(None, description="simulator config file (YAML)")),
+    seed=(int | None, Field(None, description="slide seed (default: the config's)")),
+    truth_dir=(str | None, Field(None, description="keep the truth here (default: a temp dir)")),
+    truth_maps=(bool, Field(True, description="write maps.npz (about 2 s)")),
+    truth_camera=(bool, Field(False, description="write camera.json and labels.png")),
+    **_SECTIONS,
+)
+
+
+def lab_config(config: str | None = None, seed: int | None = None,
+               **sections: Any) -> SimConfig:
+    """A config file's ``SimConfig`` with inline sections and a seed laid over it."""
+    try:
+        base = load_sim_config(config) if config else SimConfig()
+        chosen = {k: v for k, v in sections.items() if v is not None}
+        cfg = SimConfig.model_validate({**dict(base), **chosen})
+        if seed is not None:
+            cfg = cfg.model_copy(update={"slide": cfg.slide.model_copy(update={"seed": seed})})
+    except ValueError as exc:
+        raise UsageError(f"sim-lab: {str(exc).splitlines()[0]}") from None
+    return cfg
+
+
+def make_lab(config: str | None = None, seed: int | None = None, truth_dir: str | None = None,
+             truth_maps: bool = True, truth_camera: bool = False, **sections: Any) -> SimLab:
+    """The ``sim-lab`` device: the whole simulated lab, opened in-process by the run."""
+    return SimLab(lab_config(config, seed, **sections), truth_dir, truth_maps, truth_camera)
+
+
+make_lab.Params = LabParams  # type: ignore[attr-defined]
+
+
+class CameraParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    address: str = Field("sim://camera", description="the lab's camera address")
+    exposure_s: float = Field(0.05, ge=0, description="modelled exposure per frame")
+
+
+class SimCameraDevice:
+    """The ``sim-camera`` device: the lab's camera, in-process (cameras are not on a wire)."""
+
+    Params = CameraParams
+
+    def __init__(self, address: str = "sim://camera", exposure_s: float = 0.05) -> None:
+        self.address, self.exposure_s = address, exposure_s
+        self.camera: Any = None
+
+    async def open(self) -> None:
+        self.camera = camera_at(self.address)
+
+    async def capture(self) -> np.ndarray:
+        if self.camera is None:
+            await self.open()
+        await clock.get().sleep(self.exposure_s)
+        return await self.camera.capture()

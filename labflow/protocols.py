@@ -161,12 +161,13 @@ class Motion(Protocol):
 
 @dataclass(frozen=True)
 class Contact:
-    """The outcome of a touchdown: made (at ``z_mm``), or failed with a reason."""
+    """How a touchdown ended: made (resting at ``z_mm``), or failed with a reason."""
 
     ok: bool
-    z_mm: float = float("nan")
-    overtravel_mm: float = 0.0
+    z_mm: float | None = None  # where the probe rests; None once it was lifted
+    surface_mm: float | None = None  # surface height: sensed, or a surface map's estimate
     attempts: int = 1
+    sensed: bool = False  # whether the surface was sensed (e.g. current onset) or assumed
     reason: str = ""
 
 

@@ -1,0 +1,43 @@
+"""The four-point-probe end effector: photocurrent and photoconductance.
+
+* end effector ``fourpoint`` (:class:`labflow_fourpoint.effector.FourPointProbe`);
+* segmenter ``sim-truth`` (simulation only: film outlines from the simulated slide);
+* stage ``hand-poses`` (a plan of hand-placed poses, for smoke recipes and bring-up);
+* benchmark ``measure`` (time per contact, point-by-point against buffered sweeps).
+
+See docs/instruments.md.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from labflow import hookimpl
+
+
+@hookimpl
+def labflow_register_end_effectors() -> dict[str, Any]:
+    from labflow_fourpoint.effector import FourPointProbe
+
+    return {"fourpoint": FourPointProbe}
+
+
+@hookimpl
+def labflow_register_segmenters() -> dict[str, Any]:
+    from labflow_fourpoint.simtruth import SimTruthSegmenter
+
+    return {"sim-truth": SimTruthSegmenter}
+
+
+@hookimpl
+def labflow_register_stages() -> dict[str, Any]:
+    from labflow_fourpoint.handposes import HandPoses
+
+    return {"hand-poses": HandPoses}
+
+
+@hookimpl
+def labflow_register_benchmarks() -> dict[str, Any]:
+    from labflow_fourpoint.bench import MeasureBench
+
+    return {"measure": MeasureBench()}

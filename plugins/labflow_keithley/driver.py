@@ -1,0 +1,287 @@
+"""The ``keithley2400`` device: a 2400-series source meter over pyvisa.
+
+Every VISA call is blocking, so each instrument owns one executor thread and every call goes
+through it: calls can never interleave on the wire, and a make-safe queued behind an
+in-flight sweep runs as soon as that sweep's last byte is read.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal, TypeVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from labflow.errors import UsageError
+from labflow_keithley import scpi
+from labflow_keithley.scpi import InstrumentError, Readings
+
+log = logging.getLogger("labflow.keithley")
+T = TypeVar("T")
+
+SweepMode = Literal["point", "buffered"]
+# Per reading, on top of integration and source delay: A/D, auto-zero and transfer overhead.
+READING_OVERHEAD_S = 0.002
+
+
+class KeithleyParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    resource: str = Field(description="VISA resource, e.g. TCPIP::127.0.0.1::5025::SOCKET")
+    backend: str = Field("@py", description="pyvisa backend ('@py' is pyvisa-py)")
+    compliance_A: float = Field(1e-4, gt=0, le=1.05, description="current compliance")
+    nplc: float = Field(1.0, ge=0.01, le=10, description="integration time in power-line cycles")
+    source_delay_s: float = Field(0.005, ge=0, le=60, description="settling before each reading")
+    voltage_range_V: float | None = Field(None, gt=0, le=210, description="None: auto range")
+    current_range_A: float | None = Field(None, gt=0, le=1.05, description="None: auto range")
+    mode: SweepMode = Field("buffered", description="point: one :READ? per point")
+    timeout_s: float = Field(3.0, gt=0, description="VISA timeout beyond a call's modelled time")
+    retries: int = Field(1, ge=0, le=5, description="re-sends after an instrument timeout")
+    ramp_step_V: float = Field(5.0, gt=0, description="largest step when ramping to 0 V")
+    read_termination: str = "\n"
+    write_termination: str = "\n"
+    reset: bool = Field(True, description="send *RST and *CLS on open")
+
+
+class Keithley2400:
+    """A :class:`labflow.protocols.SourceMeter`: ``sweep(voltages)`` and ``make_safe()``."""
+
+    Params = KeithleyParams
+
+    def __init__(self, resource: str, **params: Any) -> None:
+        p = KeithleyParams(resource=resource, **params)
+        self.p = p
+        self.compliance_a = p.compliance_A
+        self.mode: SweepMode = p.mode
+        self.idn = ""
+        self.level_v = 0.0  # what the source is believed to output now
+        self.output_on = False
+        self.retried = 0  # instrument timeouts recovered from, over the instrument's life
+        self.line_hz = 50.0  # the mains frequency the instrument integrates over (asked on open)
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keithley")
+        self._rm: Any = None
+        self._inst: Any = None
+
+    # -- plumbing --
+
+    async def _call(self, fn: Callable[..., T], *args: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, fn, *args)
+
+    def _reading_s(self) -> float:
+        return self.p.nplc / self.line_hz + self.p.source_delay_s + READING_OVERHEAD_S
+
+    def _write(self, line: str) -> None:
+        self._inst.write(line)
+
+    def _query(self, line: str, modelled_s: float = 0.0) -> str:
+        """A query whose one-off timeout is retried; the VISA timeout covers the work asked."""
+        import pyvisa
+
+        self._inst.timeout = int(1000 * (self.p.timeout_s + 2.0 * modelled_s))
+        for attempt in range(self.p.retries + 1):
+            try:
+                return self._inst.query(line)
+            except pyvisa.errors.VisaIOError as exc:
+                if exc.error_code != pyvisa.constants.StatusCode.error_timeout:
+                    raise InstrumentError(f"{line}: {exc.description}") from None
+                if attempt == self.p.retries:
+                    raise InstrumentError(
+                        f"{line}: no answer within {self._inst.timeout / 1000:g} s "
+                        f"({attempt + 1} tries)"
+                    ) from None
+                log.warning("%s timed out; clearing and sending again", line)
+                self.retried += 1
+                self._inst.clear()  # drop anything half-arrived before asking again
+        raise AssertionError("unreachable")
+
+    # -- lifecycle --
+
+    async def open(self) -> None:
+        await self._call(self._open)
+
+    def _open(self) -> None:
+        import pyvisa
+
+        try:
+            self._rm = pyvisa.ResourceManager(self.p.backend)
+            self._inst = self._rm.open_resource(
+                self.p.resource,
+                read_termination=self.p.read_termination,
+                write_termination=self.p.write_termination,
+                timeout=int(1000 * self.p.timeout_s),
+            )
+            # pyvisa-py connects lazily: the first exchange is what proves the line works.
+            self.idn = self._query("*IDN?").strip()
+            self._no_delay()
+        except (pyvisa.errors.Error, InstrumentError, ValueError, OSError) as exc:
+            self._discard()
+            raise UsageError(f"keithley2400: cannot open {self.p.resource!r}: {exc}") from None
+        if self.p.reset:
+            self._write("*RST")
+            self._write("*CLS")
+        self.output_on, self.level_v = False, 0.0
+        self._configure()
+
+    def _no_delay(self) -> None:
+        """On a raw socket, send each short command at once, not after the last one's ACK.
+
+        Without TCP_NODELAY a command followed by a query waits out the peer's delayed ACK
+        (40 ms on Linux) every time. pyvisa-py does not accept VI_ATTR_TCPIP_NODELAY through
+        ``set_visa_attribute`` for SOCKET sessions, so it is set on the session's socket.
+        """
+        import socket
+
+        session = getattr(self._inst.visalib, "sessions", {}).get(self._inst.session)
+        sock = getattr(session, "interface", None)
+        if isinstance(sock, socket.socket):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def _discard(self) -> None:
+        for handle in (self._inst, self._rm):
+            if handle is not None:
+                with contextlib.suppress(Exception):  # already broken; nothing to save
+                    handle.close()
+        self._inst = self._rm = None
+
+    def _configure(self) -> None:
+        p = self.p
+        for line in scpi.configure_lines(
+            p.compliance_A, p.nplc, p.source_delay_s, p.voltage_range_V, p.current_range_A
+        ):
+            self._write(line)
+        self.line_hz = float(self._query(":SYST:LFR?"))
+        errors = self._drain_errors()
+        if errors:
+            text = "; ".join(f"{code} {msg}" for code, msg in errors)
+            raise InstrumentError(f"keithley2400 rejected its configuration: {text}")
+
+    def _drain_errors(self, limit: int = 32) -> list[tuple[int, str]]:
+        errors = []
+        for _ in range(limit):
+            code, message = scpi.parse_error(self._query(":SYST:ERR?"))
+            if code == 0:
+                break
+            errors.append((code, message))
+        return errors
+
+    async def close(self) -> None:
+        try:
+            if self._inst is not None:
+                await self.make_safe()
+                await self._call(self._close)
+        finally:
+            self._executor.shutdown(wait=False)
+
+    def _close(self) -> None:
+        self._discard()
+
+    async def __aenter__(self) -> Keithley2400:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *_: Any) -> None:
+        await self.close()
+
+    # -- measuring --
+
+    async def sweep(self, voltages: Sequence[float]) -> np.ndarray:
+        """Currents at ``voltages`` (NaN where the instrument overflowed)."""
+        return (await self.iv(voltages)).current
+
+    async def iv(self, voltages: Sequence[float], mode: SweepMode | None = None) -> Readings:
+        """Source each voltage and read (V, I); the output stays on afterwards.
+
+        ``buffered`` runs the instrument's own staircase sweep (one ``:READ?`` for all points)
+        and needs evenly spaced voltages; ``point`` sets and reads one voltage at a time.
+        """
+        v = [float(x) for x in voltages]
+        if not v or not all(np.isfinite(v)):
+            raise ValueError("a sweep needs one or more finite voltages")
+        mode = mode or self.mode
+        if mode == "buffered":
+            steps = scpi.linear_steps(v)
+            if steps is None:
+                raise ValueError("a buffered sweep needs two or more evenly spaced voltages")
+            return await self._call(self._buffered, *steps)
+        readings = []
+        for level in v:  # one executor call per point, so a cancellation stops between points
+            readings.append(await self._call(self._point, level))
+        return _concat(readings)
+
+    def _output(self, on: bool) -> None:
+        if on != self.output_on:
+            self._write(":OUTP ON" if on else ":OUTP OFF")
+            self.output_on = on
+
+    def _point(self, level: float) -> Readings:
+        self._write(f":SOUR:VOLT {level:g}")
+        self.level_v = level
+        self._output(True)
+        text = self._query(":READ?", self._reading_s())
+        return scpi.parse_readings(text, expected=1)
+
+    def _buffered(self, start: float, stop: float, points: int) -> Readings:
+        # The bias level is where the output sits before the staircase and where the
+        # instrument returns after it: the sweep's start, so that nothing ever jumps.
+        self._write(f":SOUR:VOLT {start:g}")
+        for line in scpi.sweep_lines(start, stop, points):
+            self._write(line)
+        self._output(True)
+        self.level_v = start
+        try:
+            text = self._query(":READ?", points * self._reading_s())
+        except BaseException:
+            self.level_v = max(start, stop, key=abs)  # stopped mid-staircase: assume the worst
+            raise
+        finally:
+            for line in scpi.end_sweep_lines():
+                self._write(line)
+        return scpi.parse_readings(text, expected=points)
+
+    async def measure_current(self, level: float) -> float:
+        """One reading at ``level`` volts (NaN on overflow)."""
+        return float((await self._call(self._point, float(level))).current[0])
+
+    # -- safety --
+
+    async def make_safe(self) -> None:
+        """Ramp the source to 0 V in steps of at most ``ramp_step_V``, then turn the output off.
+
+        Queued on the instrument's own thread, so it follows any call already on the wire; it
+        is shielded so that a cancellation arriving now cannot leave the output on.
+        """
+        if self._inst is None:
+            return
+        await asyncio.shield(self._call(self._make_safe))
+
+    def _make_safe(self) -> None:
+        if self.output_on:
+            for level in scpi.ramp_levels(self.level_v, self.p.ramp_step_V):
+                self._write(f":SOUR:VOLT {level:g}")
+                self.level_v = level
+        else:
+            self._write(":SOUR:VOLT 0")
+            self.level_v = 0.0
+        self._write(":OUTP OFF")
+        self.output_on = False
+        # A round trip, so we know the instrument has executed the writes before calling it safe.
+        state = self._query(":OUTP?").strip()
+        if state not in ("0", "OFF"):
+            raise InstrumentError(f"output still on after :OUTP OFF (reads {state!r})")
+
+    def describe(self) -> str:
+        return f"{self.idn or 'keithley2400'} at {self.p.resource}"
+
+
+def _concat(parts: list[Readings]) -> Readings:
+    return Readings(
+        np.concatenate([r.voltage for r in parts]),
+        np.concatenate([r.current for r in parts]),
+        np.concatenate([r.overflow for r in parts]),
+        np.concatenate([r.compliance for r in parts]),
+    )

@@ -1,0 +1,173 @@
+"""The four-point effector's contact sequence, with the real Keithley driver on a scripted peer.
+
+Motion and light here are small recorders (they are not what is tested); the source meter is
+the real driver talking SCPI to a scripted photoconductor whose current depends on whether
+the recorder light is on. One shared log shows the order across all three devices.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from labflow.geometry import PolygonRegion, Pose
+from labflow.protocols import Contact, Film
+from labflow_fourpoint.effector import FourPointProbe
+from labflow_keithley.driver import Keithley2400
+
+G_DARK, G_PH = 1e-9, 5e-8
+
+
+class Photoconductor:
+    def __init__(self, log: list[str], light: Recorder) -> None:
+        self.log, self.light = log, light
+        self.level, self.sweep, self.mode, self.output = 0.0, {}, "FIX", False
+
+    def __call__(self, line: str) -> str | None:
+        head, _, arg = line.partition(" ")
+        if head == "*IDN?":
+            return "KEITHLEY INSTRUMENTS INC.,MODEL 2400,1,C30"
+        if head == ":SYST:LFR?":
+            return "50"
+        if head == ":SYST:ERR?":
+            return '0,"No error"'
+        if head == ":OUTP?":
+            return "1" if self.output else "0"
+        if head == ":SOUR:VOLT":
+            self.level = float(arg)
+        elif head == ":SOUR:VOLT:MODE":
+            self.mode = arg
+        elif head in (":SOUR:VOLT:STAR", ":SOUR:VOLT:STOP", ":SOUR:SWE:POIN"):
+            self.sweep[head] = float(arg)
+        elif head == ":OUTP":
+            self.output = arg == "ON"
+            self.log.append(f"meter output {arg}")
+        elif head == ":READ?":
+            self.log.append("meter read lit" if self.light.lit else "meter read dark")
+            n = int(self.sweep[":SOUR:SWE:POIN"]) if self.mode == "SWE" else 1
+            if self.mode == "SWE":
+                vs = np.linspace(self.sweep[":SOUR:VOLT:STAR"], self.sweep[":SOUR:VOLT:STOP"], n)
+            else:
+                vs = np.array([self.level])
+            g = G_DARK + (G_PH if self.light.lit else 0.0)
+            return ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
+        return None
+
+
+class Recorder:
+    """A light and a positioner that log what they were asked to do."""
+
+    def __init__(self, log: list[str]) -> None:
+        self.log = log
+        self.lit = False
+
+    async def set_many(self, levels: dict[int, float]) -> None:
+        self.lit = True
+        self.log.append(f"light on {sorted(levels)}")
+
+    async def set_all(self, level: float) -> None:
+        self.lit = True
+        self.log.append("light on all")
+
+    async def set(self, channel: int, level: float) -> None:
+        await self.set_many({channel: level})
+
+    async def off(self) -> None:
+        self.lit = False
+        self.log.append("light off")
+
+    async def move_to(self, pose: Pose) -> None:
+        self.log.append(f"move {pose.x:g},{pose.y:g}")
+
+    async def touchdown(self) -> Contact:
+        self.log.append("touchdown")
+        return Contact(True, z_mm=1.02)
+
+    async def lift(self) -> None:
+        self.log.append("lift")
+
+    async def position(self) -> Pose:
+        return Pose(0, 0, 0)
+
+    async def stop(self) -> None:
+        self.log.append("stop")
+
+
+FILM = Film("F1", PolygonRegion(np.array([[0, 0], [10, 0], [10, 8], [0, 8]], float)), (5, 4))
+
+
+def probe_with(peer_factory, mode: str):
+    log: list[str] = []
+    rec = Recorder(log)
+    peer = peer_factory(Photoconductor(log, rec))
+    meter = Keithley2400(peer.resource, mode=mode)
+    probe = FourPointProbe({"motion": rec, "meter": meter, "light": rec})
+    return probe, meter, log
+
+
+@pytest.mark.parametrize("mode", ["buffered", "point"])
+def test_one_contact_in_order_and_g_ph(scripted_socket, mode):
+    probe, meter, log = probe_with(scripted_socket, mode)
+
+    async def go():
+        async with meter:
+            return await probe.measure(FILM, Pose(5, 4, 10), 0)
+
+    m = asyncio.run(go())
+    assert m.status == "measured" and m.valid, m.reason
+    assert m.fields["g_ph_S"] == pytest.approx(G_PH, rel=1e-4)
+    assert m.fields["g_dark_S"] == pytest.approx(G_DARK, rel=1e-3)
+    assert len(m.arrays["voltage"]) == 40 and m.arrays["voltage"][0] == -40
+    events = [e for i, e in enumerate(log) if i == 0 or e != log[i - 1]]  # points repeat
+    contact = events[: events.index("lift") + 1]
+    assert contact == [
+        "move 5,4",
+        "touchdown",
+        "meter output ON",
+        "meter read dark",
+        "light on all",
+        "meter read lit",
+        "meter output OFF",
+        "light off",
+        "lift",
+    ]
+
+
+def test_an_off_film_pose_is_skipped_untouched(scripted_socket):
+    probe, meter, log = probe_with(scripted_socket, "buffered")
+
+    async def go():
+        async with meter:
+            return await probe.measure(FILM, Pose(9.5, 4, 0), 3)
+
+    m = asyncio.run(go())
+    assert m.status == "skipped" and not m.valid
+    assert "leaves the film" in m.reason
+    assert not [e for e in log if e.startswith(("move", "touchdown", "meter read"))]
+    assert "g_ph_S" not in m.fields
+
+
+def test_make_safe_order_source_then_light_then_lift(scripted_socket):
+    probe, meter, log = probe_with(scripted_socket, "point")
+
+    async def go():
+        async with meter:
+            task = asyncio.create_task(probe.measure(FILM, Pose(5, 4, 10), 0))
+            while "light on all" not in log:
+                await asyncio.sleep(0.002)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            mark = len(log)
+            await probe.make_safe()
+            return log[mark:]
+
+    after = asyncio.run(go())
+    # The cancelled contact made itself safe first (source off, then light off) ...
+    cut = log.index("light on all")
+    tail = [e for e in log[cut:] if not e.startswith("meter read")]
+    assert tail[:3] == ["light on all", "meter output OFF", "light off"]
+    # ... and the engine's make_safe runs the same order, ending with the lift.
+    assert after == ["meter output OFF", "light off", "lift"]

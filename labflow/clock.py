@@ -10,6 +10,11 @@ Everything on the loop sees the same clock: ``asyncio.sleep``, ``asyncio.wait_fo
 ``loop.call_later`` are virtual under a :class:`SimClock`. Devices and simulators model a
 duration with ``await clock.sleep(dt)`` (or plain ``asyncio.sleep``).
 
+Work handed to a thread (``loop.run_in_executor``, ``asyncio.to_thread``: e.g. a blocking VISA
+call) is host processing too: while such a job is in flight, virtual time waits for it, unless
+a simulated device is mid-request (inside :meth:`Clock.busy`), which is what the thread may be
+waiting on. A simulator wraps its handling of one request in ``busy()``.
+
 Deadlines (command timeouts) go through :meth:`Clock.timeout`. Under simulation they are not
 jump targets: virtual time reaches a deadline only after ``stall_s`` of wall time with nothing
 else to do, so a loopback byte that is late under load can never fire a timeout early, while a
@@ -22,8 +27,8 @@ import asyncio
 import contextvars
 import selectors
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from contextlib import asynccontextmanager, contextmanager
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -58,6 +63,19 @@ class Clock:
     def timeout(self, seconds: float) -> Any:
         """An async context manager raising ``TimeoutError`` after ``seconds`` on this clock."""
         return asyncio.timeout(seconds)
+
+    @contextmanager
+    def busy(self) -> Iterator[None]:
+        """Mark a simulated device as serving a request (a no-op on the real clock)."""
+        loop = asyncio.get_running_loop()
+        if not isinstance(loop, _SimLoop):
+            yield
+            return
+        loop.busy += 1
+        try:
+            yield
+        finally:
+            loop.busy -= 1
 
     def new_loop(self) -> asyncio.AbstractEventLoop:
         return asyncio.new_event_loop()
@@ -184,6 +202,12 @@ class _VirtualSelector(selectors.BaseSelector):
         events = self._real.select(clock.grace_s)
         if events:
             return events
+        if loop.threads and not loop.busy:
+            # A thread is working outside the loop and no device is serving it: its work takes
+            # no virtual time. (After stall_s, go on anyway: nothing must wait forever.)
+            events = self._real.select(clock.stall_s)
+            if events:
+                return events
         gap = max(0.0, target - loop.virtual)
         wall = clock.stall_s if is_deadline else gap / clock.time_scale - clock.grace_s
         if wall > 0 or is_deadline:
@@ -201,12 +225,24 @@ class _SimLoop(asyncio.SelectorEventLoop):
         selector = _VirtualSelector(clock)
         self.virtual = 0.0
         self.deadlines: set[asyncio.TimerHandle] = set()
+        self.threads = 0  # executor jobs in flight
+        self.busy = 0  # simulated devices serving a request
         super().__init__(selector)
         selector.loop = self
         self.wall_start = time.monotonic()
 
     def time(self) -> float:
         return self.virtual
+
+    def run_in_executor(self, executor: Any, func: Callable[..., T], *args: Any) -> Any:
+        future = super().run_in_executor(executor, func, *args)
+        self.threads += 1
+
+        def done(_: Any) -> None:
+            self.threads -= 1
+
+        future.add_done_callback(done)
+        return future
 
     def next_jump(self) -> tuple[float | None, bool]:
         """The earliest timer to jump to, preferring any that is not a deadline."""

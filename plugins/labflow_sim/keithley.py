@@ -209,11 +209,13 @@ class KeithleySim:
                     continue
                 except (asyncio.IncompleteReadError, ConnectionError):
                     return
-                async with self._lock:
-                    answer = await self.handle(raw.decode("latin-1").strip())
-                if answer is not None:
-                    writer.write(answer.encode("latin-1") + b"\n")
-                    await writer.drain()
+                # busy(): a client in a thread (pyvisa) is waiting on this request.
+                with clock.get().busy():
+                    async with self._lock:
+                        answer = await self.handle(raw.decode("latin-1").strip())
+                    if answer is not None:
+                        writer.write(answer.encode("latin-1") + b"\n")
+                        await writer.drain()
         finally:
             self._conns.discard(writer)
             writer.close()

@@ -122,9 +122,10 @@ def test_blocking_client_in_a_thread_against_an_in_loop_server():
 
         async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             while line := await reader.readline():
-                await clock.sleep(0.1)
-                writer.write(b"1.0e-6\n" if line.strip() == b"READ?" else b"?\n")
-                await writer.drain()
+                with clock.busy():  # as every simulator serving a request does
+                    await clock.sleep(0.1)
+                    writer.write(b"1.0e-6\n" if line.strip() == b"READ?" else b"?\n")
+                    await writer.drain()
             writer.close()
 
         server = await asyncio.start_server(serve, "127.0.0.1", 0)
@@ -152,6 +153,31 @@ def test_blocking_client_in_a_thread_against_an_in_loop_server():
         return clock.now()
 
     assert SimClock(1e6).run(main) == pytest.approx(3.0, rel=1e-6)
+
+
+def test_work_in_a_thread_takes_no_virtual_time():
+    """Host computation handed to a thread (e.g. inference) must not let devices run on."""
+
+    async def main():
+        clock = clocks.get()
+        ticks = 0
+
+        async def other_device() -> None:
+            nonlocal ticks
+            while True:
+                await clock.sleep(0.01)
+                ticks += 1
+
+        ticker = asyncio.create_task(other_device())
+        await clock.sleep(0.05)
+        before = ticks, clock.now()
+        await asyncio.to_thread(burn, 0.2)  # 0.2 s of host work: 2000 ticks at this scale
+        after = ticks, clock.now()
+        ticker.cancel()
+        return before, after
+
+    before, after = SimClock(100.0, stall_s=5.0).run(main)
+    assert after[1] - before[1] < 0.03 and after[0] - before[0] <= 2
 
 
 def test_real_clock_runs_in_real_time():

@@ -1,0 +1,52 @@
+"""Vision: camera calibration, rectification to the robot frame, film segmentation.
+
+Modules: ``calibration`` (intrinsics, homography, saved files), ``mesh`` (the residual
+correction), ``pairs`` (taught point pairs), ``rectify`` (pixel maps, rectified images),
+``segment`` (the classical segmenter), ``films`` (films, regions and crops in mm), ``layout``
+(films to the recipe's drop positions), ``pipeline`` (image to named films), ``camera``
+(OpenCV cameras), ``stages`` (capture, rectify, segment), ``cli`` and ``bench``.
+
+Segmenters are a plugin kind: ``factory(**params)`` returns an object with
+``find(image: BGR uint8 array, px_per_mm: float) -> segment.Segmentation``. Everything after
+that (films in mm, crops, layout names) is shared, so a learned segmenter only has to find
+masks; it should load user-supplied weights, since nothing is downloaded at run time.
+"""
+
+from __future__ import annotations
+
+from labflow import hookimpl
+
+
+@hookimpl
+def labflow_register_segmenters() -> dict:
+    from labflow_vision.segment import ClassicalSegmenter
+
+    return {"classical": ClassicalSegmenter}
+
+
+@hookimpl
+def labflow_register_devices() -> dict:
+    from labflow_vision.camera import OpenCVCamera
+
+    return {"opencv-camera": OpenCVCamera}
+
+
+@hookimpl
+def labflow_register_stages() -> dict:
+    from labflow_vision.stages import CaptureStage, RectifyStage, SegmentStage
+
+    return {"capture": CaptureStage, "rectify": RectifyStage, "segment": SegmentStage}
+
+
+@hookimpl
+def labflow_register_commands() -> dict:
+    from labflow_vision.cli import CalibrateCommand, SegmentCommand
+
+    return {"calibrate": CalibrateCommand(), "segment": SegmentCommand()}
+
+
+@hookimpl
+def labflow_register_benchmarks() -> dict:
+    from labflow_vision.bench import VisionBenchmark
+
+    return {"vision": VisionBenchmark()}

@@ -127,6 +127,9 @@ class MarlinParams(BaseModel):
     reconnect_delay_s: float = Field(0.25, ge=0, description="first wait; doubles, max 4 s")
     rehome_after_reconnect: bool = True
     verify_moves: bool = Field(True, description="confirm each move's end (not Z down) with M114")
+    home_on_open: bool = Field(
+        False, description="home once connected, so the run starts from a known position"
+    )
     transcript: str | None = Field(None, description="append every line sent/received here")
 
     @model_validator(mode="after")
@@ -174,8 +177,10 @@ class Marlin:
     # -- connection -------------------------------------------------------------------------
 
     async def open(self) -> None:
-        """Connect and handshake (``M110 N0``, ``M115``); does not home."""
+        """Connect and handshake (``M110 N0``, ``M115``); home only if ``home_on_open``."""
         await self._connect()
+        if self.params.home_on_open:
+            await self.home()
 
     async def close(self) -> None:
         if self._link is not None:

@@ -237,3 +237,31 @@ def test_emergency_stop_halts_the_gantry_mid_move():
             await marlin.move_to(Pose(10.0, 10.0, 0.0))
 
     with_lab(main)
+
+
+def test_home_on_open_starts_the_run_from_a_known_position():
+    async def run() -> tuple[bool, bool, Pose]:
+        sim = labs.make_lab(truth_maps=False, seed=5)
+        await sim.open()
+        try:
+            plain = Marlin(port=sim.addresses["marlin"])
+            await plain.open()
+            plain_homed = plain.homed
+            await plain.close()
+            homing = Marlin(port=sim.addresses["marlin"], home_on_open=True)
+            await homing.open()
+            homed, where = homing.homed, await homing.position()
+            await homing.close()
+            return plain_homed, homed, where
+        finally:
+            await sim.close()
+
+    results: list = []
+
+    async def main() -> None:
+        results.extend(await run())
+
+    run_sim(main)
+    plain_homed, homed, where = results
+    assert not plain_homed and homed
+    assert abs(where.x) < 1e-6 and abs(where.y) < 1e-6

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from labflow.errors import UsageError
+from labflow.userfiles import output_dir
 
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 
@@ -68,17 +69,6 @@ def _one_line(exc: Exception) -> str:
     return str(exc).splitlines()[0]
 
 
-def _writable_dir(path: str, what: str) -> Path:
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise UsageError(f"{what} '{path}' exists and is not a directory")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create {what} '{path}': {exc.strerror}") from None
-    return p
-
-
 def _image_path(path: str | Path) -> Path:
     p = Path(path)
     if p.suffix.lower() not in _IMAGE_SUFFIXES:
@@ -109,7 +99,7 @@ class RenderAction:
 
     def run(self, args: argparse.Namespace) -> int:
         out = _image_path(args.out)  # checked before the slide is drawn
-        truth_dir = _writable_dir(args.truth, "truth directory") if args.truth else None
+        truth_dir = output_dir(args.truth, "truth directory") if args.truth else None
         slide, camera = world(args)
         frame = camera.frame(seed=args.frame_seed, noise=not args.clean)
         _write_image(out, frame)
@@ -143,7 +133,7 @@ class FixturesAction:
             raise UsageError(f"--points must be 4..1000, not {args.points}")
         if not args.noise_mm >= 0:
             raise UsageError(f"--noise-mm must be >= 0, not {args.noise_mm}")
-        out = _writable_dir(args.out, "output directory")
+        out = output_dir(args.out, "output directory")
         slide, camera = world(args)
         seed = slide.config.seed
         try:
@@ -176,7 +166,7 @@ class ServeAction:
 
         if not args.time_scale > 0:
             raise UsageError(f"--time-scale must be positive, not {args.time_scale}")
-        truth = _writable_dir(args.truth, "truth directory") if args.truth else None
+        truth = output_dir(args.truth, "truth directory") if args.truth else None
         return serve(sim_config(args), args.time_scale, truth)
 
 

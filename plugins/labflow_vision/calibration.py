@@ -354,16 +354,10 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         """Read a calibration file; anything wrong with it is one UsageError line."""
-        from labflow import yamlsafe
+        from labflow.userfiles import read_yaml
 
         p = Path(path)
-        if not p.is_file():
-            raise UsageError(f"no such calibration file: '{p}'")
-        try:
-            doc, _ = yamlsafe.load_file(p)
-        except yamlsafe.YamlError as exc:
-            where = f":{exc.line}" if exc.line else ""
-            raise UsageError(f"{p}{where}: {exc.message}") from None
+        doc, _ = read_yaml(p, "calibration file")
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise UsageError(f"{p}: not a labflow calibration (expected format '{FORMAT}')")
         try:

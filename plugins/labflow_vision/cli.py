@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from labflow.errors import UsageError
+from labflow.userfiles import output_dir
 from labflow_vision.imageio import IMAGE_SUFFIXES
 
 
@@ -183,7 +184,7 @@ class SegmentCommand:
             spec = args.calibration or SIM_BENCH
             pixel_map, described = load_calibration(spec), f"calibration {spec}"
             check_scale(pixels, pixel_map)
-        crops = imageio.output_dir(args.crops, "crops directory") if args.crops else None
+        crops = output_dir(args.crops, "crops directory") if args.crops else None
         segmenter = make_segmenter(args.segmenter)
         result = find_films(pixels, pixel_map, segmenter, layout=layout, grid=grid,
                             keep_unassigned=True, crop_px=args.crop_px,

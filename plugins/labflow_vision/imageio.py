@@ -59,17 +59,6 @@ def output_path(path: str | Path, what: str, suffixes: tuple[str, ...] = (".png"
     return p
 
 
-def output_dir(path: str | Path, what: str) -> Path:
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise UsageError(f"{what} '{p}' exists and is not a directory")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create {what} '{p}': {exc.strerror}") from None
-    return p
-
-
 def write_png(path: str | Path, image: np.ndarray) -> None:
     import cv2
 

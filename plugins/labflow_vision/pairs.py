@@ -46,16 +46,10 @@ def _xy(value: object, where: str) -> list[float]:
 
 
 def read_pairs(path: str | Path) -> PairsFile:
-    from labflow import yamlsafe
+    from labflow.userfiles import read_yaml
 
     p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"no such pairs file: '{p}'")
-    try:
-        doc, lines = yamlsafe.load_file(p)
-    except yamlsafe.YamlError as exc:
-        where = f":{exc.line}" if exc.line else ""
-        raise UsageError(f"{p}{where}: {exc.message}") from None
+    doc, lines = read_yaml(p, "pairs file")
 
     def at(*key: str | int) -> str:
         line = lines.get(tuple(key))

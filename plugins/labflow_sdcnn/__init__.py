@@ -1,0 +1,59 @@
+"""Pose predictors: the self-supervised spatially differentiable CNN and its kin.
+
+Registers the ``sdcnn`` (default), ``refine`` and ``random-search`` pose predictors, the
+``labflow poses`` and ``labflow train`` commands, the ``predict_poses`` stage and the
+``labflow bench poses`` benchmark. Torch and OpenCV load only when one of them is used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from labflow import hookimpl
+
+from .params import RandomSearchParams, RefineParams, SdcnnParams
+
+
+def _lazy(class_name: str, params: type) -> Callable[..., Any]:
+    """A factory that imports the predictor module (torch, cv2) only when called."""
+
+    def factory(**kwargs: Any) -> Any:
+        from . import predictors
+
+        return getattr(predictors, class_name)(**kwargs)
+
+    factory.Params = params  # type: ignore[attr-defined]
+    factory.__name__ = class_name
+    factory.__doc__ = f"Build a {class_name}."
+    return factory
+
+
+@hookimpl
+def labflow_register_pose_predictors() -> dict[str, Callable[..., Any]]:
+    return {
+        "sdcnn": _lazy("SdcnnPredictor", SdcnnParams),
+        "refine": _lazy("RefinePredictor", RefineParams),
+        "random-search": _lazy("RandomSearchPredictor", RandomSearchParams),
+    }
+
+
+@hookimpl
+def labflow_register_commands() -> dict[str, Any]:
+    from .commands import PosesCommand, TrainCommand
+
+    return {"poses": PosesCommand(), "train": TrainCommand()}
+
+
+@hookimpl
+def labflow_register_benchmarks() -> dict[str, Any]:
+    from .bench import PosesBenchmark
+
+    return {"poses": PosesBenchmark()}
+
+
+@hookimpl
+def labflow_register_stages() -> dict[str, Any]:
+    from .stage import PredictPosesStage
+
+    return {"predict_poses": PredictPosesStage}

@@ -1,0 +1,116 @@
+"""``labflow bench poses``: pose predictors side by side on held-out synthetic films.
+
+Each trial is a fresh set of held-out films (other seeds than training, a different outline
+mix). Every predictor runs on the same films in the same process; figures are the median over
+trials, with the range in brackets when there is more than one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+
+DEFAULT_PREDICTORS = "sdcnn,refine,random-search"
+
+
+def _fmt(values: list[float], digits: int = 3) -> str:
+    med = statistics.median(values)
+    if len(values) == 1:
+        return f"{med:.{digits}f}"
+    return f"{med:.{digits}f} [{min(values):.{digits}f}-{max(values):.{digits}f}]"
+
+
+class PosesBenchmark:
+    help = "pose predictors on held-out synthetic films: validity, coverage, speed"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--predictors", default=DEFAULT_PREDICTORS,
+                            help=f"comma-separated (default {DEFAULT_PREDICTORS})")
+        parser.add_argument("--k", type=int, default=3)
+        parser.add_argument("--films", type=int, default=100, help="films per trial")
+        parser.add_argument("--trials", type=int, default=1)
+        parser.add_argument("--mix", default="held-out", help="held-out or sim-like")
+        parser.add_argument("--seed", type=int, default=0, help="first trial's seed offset")
+        parser.add_argument("--reference", type=int, default=1000,
+                            help="random-search N whose coverage is the reference (0: none)")
+        parser.add_argument("--all-k", action="store_true",
+                            help="also the all-k-valid rate for k = 1..6 (first predictor)")
+        parser.add_argument("--threads", type=int, default=2)
+
+    def run(self, args: argparse.Namespace) -> int:
+        import torch
+
+        from labflow.errors import UsageError
+        from labflow.geometry import MaskRegion
+        from labflow.tables import format_table
+
+        from .commands import make_predictor
+        from .metrics import evaluate, time_per_film
+        from .network import parameter_count
+        from .shapes import HELD_OUT_SEED, MIXES
+
+        if args.mix not in MIXES or args.mix == "train":
+            raise UsageError(f"--mix must be held-out or sim-like, got '{args.mix}'")
+        if min(args.films, args.trials, args.k, args.threads) < 1:
+            raise UsageError("--films, --trials, --k and --threads must be >= 1")
+        torch.set_num_threads(args.threads)
+        names = [n.strip() for n in args.predictors.split(",") if n.strip()]
+        predictors = {n: make_predictor(n) for n in names}
+        reference = make_predictor("random-search", n=args.reference) if args.reference else None
+        from .shapes import make_films
+
+        stats: dict[str, dict[str, list[float]]] = {n: {} for n in names}
+        ref_cov: list[float] = []
+        all_k: dict[int, list[tuple[float, float]]] = {}
+        for t in range(args.trials):
+            films = make_films(MIXES[args.mix], args.films, HELD_OUT_SEED + args.seed + t)
+            masks = [f.mask for f in films]
+            regions = [MaskRegion(m) for m in masks]
+            if reference:
+                ev = evaluate(reference, masks, args.k, 0.117, reference.rules, regions)
+                ref_cov.append(ev.repaired.coverage)
+            for n, pred in predictors.items():
+                ev = evaluate(pred, masks, args.k, pred.mm_per_px, pred.rules, regions)
+                ms = time_per_film(pred, masks, args.k, repeats=2)
+                for key, value in (
+                    ("raw", ev.raw.valid_rate), ("repaired", ev.repaired.valid_rate),
+                    ("all_raw", ev.raw.all_valid_rate), ("all", ev.repaired.all_valid_rate),
+                    ("coverage", ev.repaired.coverage), ("angular", ev.repaired.angular_var),
+                    ("ms", ms),
+                ):
+                    stats[n].setdefault(key, []).append(value)
+            if args.all_k:
+                first = predictors[names[0]]
+                for k in range(1, 7):
+                    if first.max_k is not None and k > first.max_k:
+                        continue
+                    ev = evaluate(first, masks, k, first.mm_per_px, first.rules, regions)
+                    all_k.setdefault(k, []).append((ev.raw.all_valid_rate,
+                                                    ev.repaired.all_valid_rate))
+
+        header = ["predictor", "valid raw", "valid repaired", "all-valid raw", "all-valid",
+                  "coverage", "cov / ref", "ang var deg2", "ms/film", "params"]
+        rows = []
+        for n in names:
+            s = stats[n]
+            ratio = ([c / r for c, r in zip(s["coverage"], ref_cov, strict=True) if r > 0]
+                     if ref_cov else [])
+            net = getattr(predictors[n], "net", None)
+            rows.append([
+                n, _fmt(s["raw"]), _fmt(s["repaired"]), _fmt(s["all_raw"]), _fmt(s["all"]),
+                _fmt(s["coverage"]), _fmt(ratio) if ratio else "-", _fmt(s["angular"], 1),
+                _fmt(s["ms"], 2), parameter_count(net) if net is not None else "-",
+            ])
+        if reference:
+            rows.append([f"random-search N={args.reference} (ref)", "", "", "", "",
+                         _fmt(ref_cov), "1", "", "", ""])
+        print(f"{args.trials} trial(s) x {args.films} {args.mix} films, k={args.k}, "
+              f"{args.threads} torch thread(s)")
+        print(format_table(header, rows))
+        if all_k:
+            print(f"\nall-k-valid film rate, {names[0]} (raw / repaired):")
+            print(format_table(["k", "raw", "repaired"],
+                               [[k, _fmt([a for a, _ in v]), _fmt([b for _, b in v])]
+                                for k, v in sorted(all_k.items())]))
+        return 0
+

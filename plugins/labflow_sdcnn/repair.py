@@ -1,0 +1,95 @@
+"""Validity repair: make every returned contact pass the core check, moving it as little as can be.
+
+Validity is only ever decided by :func:`labflow.geometry.check_contact` on a
+:class:`~labflow.geometry.MaskRegion` in the mask's pixel frame. The cheap geometry below merely
+*ranks* candidate replacements so that the core check runs a few times, not thousands.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from labflow.geometry import ContactRules, MaskRegion, Pose, check_contact, segment_distance
+
+MAX_CHECKS = 40  # core checks tried per contact before it is given up
+_SAMPLES = 7  # points per candidate segment for the ranking pre-filter
+
+
+def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: float):
+    """Poses on a grid over the film whose sampled points clear the edge: (n, 4) rows of
+    x, y, theta_deg and the sampled clearance."""
+    m = region.mask
+    ox, oy = region.frame.origin
+    ys, xs = np.mgrid[0 : m.shape[0] : step, 0 : m.shape[1] : step]
+    pts = np.column_stack([xs.ravel() + ox, ys.ravel() + oy])
+    pts = pts[region.signed_distance(pts) >= rules.edge_clearance]
+    if len(pts) == 0:
+        return np.zeros((0, 4))
+    n_yaw = max(2, int(math.ceil((rules.yaw_max_deg - rules.yaw_min_deg) / yaw_step)) + 1)
+    yaws = np.linspace(rules.yaw_min_deg, rules.yaw_max_deg, n_yaw)
+    cand = np.column_stack([np.repeat(pts, len(yaws), 0), np.tile(yaws, len(pts))])
+    t = np.radians(cand[:, 2])
+    direction = np.column_stack([np.cos(t), np.sin(t)])
+    along = np.linspace(-0.5, 0.5, _SAMPLES) * rules.probe_length
+    samples = cand[:, None, :2] + along[None, :, None] * direction[:, None, :]
+    clear = region.signed_distance(samples).min(1)
+    ok = clear >= rules.edge_clearance
+    return np.column_stack([cand[ok], clear[ok]])
+
+
+def _far_enough(cand: np.ndarray, accepted: Sequence[Pose], rules: ContactRules) -> np.ndarray:
+    keep = np.ones(len(cand), bool)
+    if not accepted or len(cand) == 0:
+        return keep
+    t = np.radians(cand[:, 2])
+    half = 0.5 * rules.probe_length * np.column_stack([np.cos(t), np.sin(t)])
+    a, b = cand[:, :2] - half, cand[:, :2] + half
+    for other in accepted:
+        oa, ob = other.endpoints(rules.probe_length)
+        keep &= segment_distance(a, b, oa[None], ob[None]) >= rules.min_separation
+    return keep
+
+
+def repair(
+    poses: Sequence[Pose],
+    region: MaskRegion,
+    rules: ContactRules,
+    target: Pose | None = None,
+    step: float | None = None,
+) -> list[Pose]:
+    """Contacts that all pass the core check, in order; each invalid one is moved to the
+    nearest passing pose (tip displacement), or dropped when none passes.
+
+    ``rules`` are in the region's units (pixels). A non-finite pose is moved from ``target``
+    (if given) instead, else the deepest candidates are tried. The result may hold fewer
+    poses than given.
+    """
+    accepted: list[Pose] = []
+    grid: np.ndarray | None = None
+    step = step or max(1.0, rules.min_separation / 2)
+    for pose in poses:
+        if pose.is_finite() and check_contact(pose, region, accepted, rules):
+            accepted.append(pose)
+            continue
+        if grid is None:
+            grid = _candidates(region, rules, step, yaw_step=4.0)
+        want = pose if pose.is_finite() else target
+        cand = grid[_far_enough(grid, accepted, rules)]
+        if len(cand) == 0:
+            continue
+        if want is None or not want.is_finite():
+            cost = -cand[:, 3]  # nothing to stay near: the deepest first
+        else:
+            tip = 0.5 * rules.probe_length * math.pi / 180.0
+            yaw = np.clip(want.theta_deg, rules.yaw_min_deg, rules.yaw_max_deg)
+            cost = np.hypot(cand[:, 0] - want.x, cand[:, 1] - want.y)
+            cost += tip * np.abs(cand[:, 2] - yaw)
+        for i in np.argsort(cost, kind="stable")[:MAX_CHECKS]:
+            moved = Pose(float(cand[i, 0]), float(cand[i, 1]), float(cand[i, 2]))
+            if check_contact(moved, region, accepted, rules):
+                accepted.append(moved)
+                break
+    return accepted

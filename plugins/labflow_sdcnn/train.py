@@ -1,0 +1,269 @@
+"""Self-supervised training of the SDCNN on synthetic film masks (``labflow train sdcnn``).
+
+No labels: the loss of :mod:`.loss` scores the network's poses on each film's precomputed
+prior, and its gradient flows back through the soft-pixel rendering into the weights. Each
+sample draws its own k (1 to 6), so one network serves every k. Seeded and deterministic: the
+same seed and thread count give the same weights.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as dt
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from labflow.geometry import ContactRules, Pose
+
+from .framing import frame_mask
+from .params import TrainConfig
+from .shapes import TRAIN_MIX, FilmMix, make_films
+
+# How often each k is trained: k = 3 (the default) most, then the hard, tightly packed 5 and 6.
+K_WEIGHTS = (0.1, 0.1, 0.25, 0.15, 0.2, 0.2)
+VAL_K = 3
+
+
+@dataclass
+class FilmData:
+    """Framed films as tensors, ready for the network and the loss."""
+
+    image: Any  # (N, 2, G, G) float16
+    prior: Any  # (N, L, L) float16
+    scalars: Any  # (N, 2)
+    probe: Any  # (N,)
+    sep: Any  # (N,)
+    frames: list = field(default_factory=list)  # Framed, kept for mapping back
+    masks: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.image.shape[0])
+
+
+def build_data(masks: Sequence[np.ndarray], mm_per_px: float, rules: ContactRules,
+               keep_masks: bool = False) -> FilmData:
+    import torch
+
+    frames = [frame_mask(m, mm_per_px, rules) for m in masks]
+    if any(f is None for f in frames):
+        raise ValueError("a training mask holds no film")
+    return FilmData(
+        image=torch.from_numpy(np.stack([f.image for f in frames])).half(),
+        prior=torch.from_numpy(np.stack([f.prior for f in frames])).half(),
+        scalars=torch.from_numpy(np.stack([f.scalars for f in frames])),
+        probe=torch.tensor([f.probe_px for f in frames]),
+        sep=torch.tensor([f.sep_px for f in frames]),
+        frames=frames,
+        masks=list(masks) if keep_masks else [],
+    )
+
+
+def _subset(data: FilmData, idx) -> FilmData:
+    return FilmData(data.image[idx], data.prior[idx], data.scalars[idx], data.probe[idx],
+                    data.sep[idx])
+
+
+@dataclass
+class TrainResult:
+    net: Any
+    history: list[dict[str, Any]]
+    best_epoch: int
+    best_val_loss: float
+    val_valid_rate: float
+    seconds: float
+    stopped: str
+
+
+def batch_loss(net, loss_fn, data: FilmData, idx, k, flip=None):
+    """Mean loss of the network on films ``idx`` with per-film ``k``; optional 180 deg turn."""
+    import torch
+
+    image = data.image[idx].float()
+    prior = data.prior[idx].float()
+    if flip is not None:
+        # A half turn keeps every segment angle, so it is a free, exact augmentation.
+        image = torch.where(flip[:, None, None, None], image.flip(-1, -2), image)
+        prior = torch.where(flip[:, None, None], prior.flip(-1, -2), prior)
+    from .loss import slot_mask
+
+    poses = net(image, data.scalars[idx], k)
+    slots = slot_mask(k, poses.shape[1])
+    return loss_fn(poses, prior, data.probe[idx], data.sep[idx], slots)
+
+
+def valid_rate(
+    net, data: FilmData, regions, k: int, rules: ContactRules, mm_per_px: float
+) -> float:
+    """Raw valid-pose rate of the network's first k slots (core check, input pixels)."""
+    import torch
+
+    from .metrics import score_film
+
+    n = len(regions)
+    net.eval()
+    with torch.no_grad():
+        out = net(data.image[:n].float(), data.scalars[:n], torch.full((n,), k)).double().numpy()
+    total = 0
+    for f, mask, region, canon in zip(data.frames[:n], data.masks[:n], regions, out, strict=True):
+        xy = f.to_input(canon[:k, :2])
+        poses = [Pose(float(x), float(y), float(t)) for (x, y), t in zip(xy, canon[:k, 2],
+                                                                          strict=True)]
+        total += score_film(mask, poses, k, mm_per_px, rules, region).valid
+    return total / (k * max(n, 1))
+
+
+def train(
+    config: TrainConfig,
+    mix: FilmMix = TRAIN_MIX,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """Train an SDCNN from scratch on ``config.images`` synthetic films of ``mix``."""
+    import torch
+
+    from .framing import film_region
+    from .loss import PoseLoss
+    from .network import SDCNN
+
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    t_start = time.monotonic()
+    rules = ContactRules()
+    films = make_films(mix, config.images, config.seed)
+    n_val = max(1, int(round(config.images * config.val_split)))
+    masks = [f.mask for f in films]
+    train_data = build_data(masks[:-n_val], config.mm_per_px, rules)
+    val_data = build_data(masks[-n_val:], config.mm_per_px, rules, keep_masks=True)
+    val_regions = [film_region(m) for m in val_data.masks[: config.val_films]]
+
+    gen = torch.Generator().manual_seed(config.seed)
+    k_probs = torch.tensor(K_WEIGHTS)
+    val_k = 1 + torch.multinomial(k_probs, len(val_data), replacement=True, generator=gen)
+
+    net = SDCNN(widths=config.widths, hidden=config.hidden, slots=len(K_WEIGHTS))
+    loss_fn = PoseLoss()
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = max(1, len(train_data) // config.batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch, pct_start=0.1
+    )
+
+    def validate() -> tuple[float, float]:
+        net.eval()
+        with torch.no_grad():
+            terms = [batch_loss(net, loss_fn, val_data, idx, val_k[idx])
+                     for idx in torch.arange(len(val_data)).split(256)]
+        loss = float(torch.cat([t.total for t in terms]).mean())
+        return loss, valid_rate(net, val_data, val_regions, VAL_K, rules, config.mm_per_px)
+
+    val_loss, rate = validate()  # the untrained network, for reference
+    history: list[dict[str, Any]] = [{"epoch": 0, "loss": None, "val_loss": val_loss,
+                                        "val_valid_rate": rate, "minutes": 0.0}]
+    best = (math.inf, -1, None, 0.0)
+    stopped = "epochs"
+    bar = _Bar(progress, config.epochs * steps_per_epoch)
+    for epoch in range(config.epochs):
+        net.train()
+        order = torch.randperm(len(train_data), generator=gen)
+        ks = 1 + torch.multinomial(k_probs, len(train_data), replacement=True, generator=gen)
+        flips = torch.rand(len(train_data), generator=gen) < 0.5
+        running = 0.0
+        for step in range(steps_per_epoch):
+            idx = order[step * config.batch : (step + 1) * config.batch]
+            terms = batch_loss(net, loss_fn, train_data, idx, ks[idx], flips[idx])
+            loss = terms.total.mean()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            running += float(loss.detach())
+            bar.advance(f"epoch {epoch + 1} loss {running / (step + 1):.3f}")
+        val_loss, rate = validate()
+        row = {"epoch": epoch + 1, "loss": running / steps_per_epoch, "val_loss": val_loss,
+               "val_valid_rate": rate, "minutes": (time.monotonic() - t_start) / 60}
+        history.append(row)
+        bar.note(f"epoch {epoch + 1} loss {row['loss']:.3f} val {val_loss:.3f} "
+                 f"valid {rate:.3f}")
+        if on_epoch:
+            on_epoch(row)
+        if val_loss < best[0] - 1e-4:
+            best = (val_loss, epoch + 1, copy.deepcopy(net.state_dict()), rate)
+        elif epoch + 1 - best[1] >= config.patience:
+            stopped = f"early stop: no better validation loss for {config.patience} epochs"
+            break
+        if config.max_minutes and row["minutes"] >= config.max_minutes:
+            stopped = f"time limit of {config.max_minutes:g} minutes"
+            break
+    bar.stop()
+    net.load_state_dict(best[2])
+    net.eval()
+    return TrainResult(net, history, best[1], best[0], best[3], time.monotonic() - t_start,
+                       stopped)
+
+
+class _Bar:
+    """A rich progress bar on a terminal; one printed line per epoch either way."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.live = None
+        if enabled and sys.stdout.isatty():
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeRemainingColumn,
+            )
+
+            self.live = Progress(TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
+                                 TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+            self.live.start()
+            self.task = self.live.add_task("train", total=total, info="")
+        self.enabled = enabled
+
+    def advance(self, info: str) -> None:
+        if self.live:
+            self.live.update(self.task, advance=1, info=info)
+
+    def note(self, line: str) -> None:
+        if self.live:
+            self.live.console.print(line)
+        elif self.enabled:
+            print(line, flush=True)
+
+    def stop(self) -> None:
+        if self.live:
+            self.live.stop()
+
+
+def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[str, Any]:
+    import torch
+
+    return {
+        "command": command,
+        "config": asdict(config),
+        "mix": TRAIN_MIX.name,
+        "best_epoch": result.best_epoch,
+        "epochs_run": len(result.history) - 1,
+        "best_val_loss": result.best_val_loss,
+        "val_valid_rate_k3": result.val_valid_rate,
+        "minutes": result.seconds / 60,
+        "stopped": result.stopped,
+        "date": dt.date.today().isoformat(),
+        "torch": str(torch.__version__),  # TorchVersion would not load with weights_only
+        "history": result.history,
+    }
+
+
+def save_result(result: TrainResult, config: TrainConfig, out: Path, command: str) -> None:
+    from .network import save_weights
+
+    save_weights(result.net, out, "sdcnn", train_meta(config, result, command))

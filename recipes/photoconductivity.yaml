@@ -1,0 +1,51 @@
+# The paper's procedure on the simulated lab, started in-process: capture the slide, rectify
+# it to the robot frame with a calibration made from the simulator's fixtures, segment the
+# 35 films and name them by the layout, predict 3 contact poses per film with the default
+# SDCNN, plan the path on modelled travel time, then measure every pose with the four-point
+# probe (-40 V to +40 V, 40 points, dark and lit, buffered sweeps). Everything streams to
+# run.rrd (Rerun) and is committed to the run's store as it happens.
+name: photoconductivity
+description: Four-point photoconductivity map of a drop-cast MAPb(Br1-xIx)3 gradient (simulated)
+seed: 0
+clock:
+  simulated: true
+  time_scale: 1000
+devices:
+  lab:
+    plugin: sim-lab
+    params: {seed: 0, truth_maps: false}
+  camera:
+    plugin: sim-camera
+    params: {address: "${lab.camera}"}
+  motion:
+    plugin: marlin
+    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
+  meter:
+    plugin: keithley2400
+    params: {resource: "${lab.keithley}", mode: buffered}
+  light:
+    plugin: led-board
+    params: {port: "${lab.leds}"}
+effector:
+  plugin: fourpoint
+  devices: {motion: motion, meter: meter, light: light}
+  params: {v_start: -40, v_stop: 40, points: 40}
+layout:
+  # 5 x 7 drops at 10 mm pitch around the slide centre (60, 45) mm, iodide fraction x
+  # running from 0 (MAPbBr3) to 1 (MAPbI3) along the array.
+  grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}
+  metadata:
+    composition: {linspace: [0, 1]}
+pipeline:
+  - {stage: capture, devices: {camera: camera}}
+  - {stage: rectify, params: {calibration: simulated-bench}}
+  - {stage: segment}
+  - {stage: predict_poses, params: {k: 3}}
+  - {stage: plan, devices: {motion: motion}, params: {metric: time}}
+  - {stage: measure}
+stream:
+  sinks:
+    - plugin: rerun
+      params: {x_array: voltage, value_field: g_ph_S, trend_key: composition}
+output:
+  dir: runs

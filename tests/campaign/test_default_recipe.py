@@ -1,0 +1,95 @@
+"""The default recipe, end to end, on a small slide: checked against the simulator's truth."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import spearmanr
+
+from labflow.geometry import Pose
+from labflow.store import Store
+from labflow_sim.truth import load_slide
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def small_variant(tmp_path: Path) -> Path:
+    """The default recipe on a 2 x 4 slide (8 films), truth kept in the run's tmp dir."""
+    text = (ROOT / "recipes" / "photoconductivity.yaml").read_text()
+    lab = f'params: {{seed: 0, truth_maps: false, truth_dir: "{tmp_path / "truth"}", '
+    lab += "slide: {rows: 2, cols: 4}}"
+    small = text.replace("params: {seed: 0, truth_maps: false}", lab)
+    small = small.replace("grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}",
+                          "grid: {rows: 2, cols: 4, pitch_mm: 10, origin_mm: [45, 40]}")
+    assert small.count("rows: 2") == 2
+    path = tmp_path / "photoconductivity-small.yaml"
+    path.write_text(small)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("campaign")
+    recipe = small_variant(tmp)
+    proc = subprocess.run(
+        [sys.executable, "-m", "labflow", "run", str(recipe), "--out", str(tmp / "run")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    store = Store(tmp / "run")
+    rows = list(store.measurements())
+    films = store.films()
+    store.close()
+    summary = json.loads((tmp / "run" / "summary.json").read_text())
+    return summary, rows, films, load_slide(tmp / "truth"), proc.stdout
+
+
+def test_every_film_is_found_and_named(run):
+    summary, _, films, slide, _ = run
+    assert summary["state"] == "finished" and summary["films"] == 8
+    assert sorted(f["id"] for f in films) == sorted(f"{r}{c}" for r in "AB" for c in (1, 2, 3, 4))
+
+
+def test_every_contact_is_judged_as_the_truth_says(run):
+    _, rows, _, slide, _ = run
+    assert len(rows) >= 12
+    for r in rows:
+        a, b = Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]).endpoints(4.5)
+        on_film = slide.segment_on_film(a, b, r["film"])
+        assert on_film == r["valid"], f"{r['film']}/{r['pose']}: {r['status']} {r['reason']}"
+
+
+def test_photoconductance_matches_the_truth_along_each_contact(run):
+    _, rows, _, slide, _ = run
+    valid = [r for r in rows if r["valid"]]
+    assert len(valid) >= 12
+    errors = []
+    for r in valid:
+        a, b = Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]).endpoints(4.5)
+        truth = float(slide.conductance_along(a, b)[1])
+        errors.append(abs(r["fields"]["g_ph_S"] / truth - 1))
+    assert np.median(errors) < 0.05 and max(errors) < 0.10
+
+
+def test_photoconductance_rises_with_composition(run):
+    _, rows, films, _, _ = run
+    composition = {f["id"]: f["metadata"]["composition"] for f in films}
+    medians = {}
+    for fid in composition:
+        values = [r["fields"]["g_ph_S"] for r in rows if r["film"] == fid and r["valid"]]
+        if values:
+            medians[fid] = float(np.median(values))
+    rho = spearmanr([composition[f] for f in medians], list(medians.values())).statistic
+    assert len(medians) >= 6 and rho >= 0.9
+
+
+def test_the_run_prints_its_directory_and_a_three_line_summary(run):
+    *_, stdout = run
+    lines = stdout.strip().splitlines()
+    assert lines[-3].startswith("run: ") and lines[-2].startswith("measurements: ")
+    assert lines[-1].startswith("time: ")

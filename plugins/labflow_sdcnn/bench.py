@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import warnings
 
 DEFAULT_PREDICTORS = "sdcnn,refine,random-search"
 
@@ -38,6 +39,14 @@ class PosesBenchmark:
         parser.add_argument("--threads", type=int, default=2)
 
     def run(self, args: argparse.Namespace) -> int:
+        from .predictors import PoseWarning
+
+        # Films too small for k contacts are expected here; their warnings would drown the table.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PoseWarning)
+            return self._run(args)
+
+    def _run(self, args: argparse.Namespace) -> int:
         import torch
 
         from labflow.errors import UsageError

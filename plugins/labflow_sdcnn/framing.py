@@ -96,23 +96,26 @@ def frame_mask(
     ``rules`` are in mm; ``region`` is :func:`film_region` of the mask, if already built. The
     framing is a pure scale and shift, so angles are unchanged.
     """
-    m = np.asarray(mask) != 0
-    blob, count, bbox = largest_component(m)
+    # Everything is read off the region's cut, which holds every film pixel: cheaper than the
+    # whole mask, and the same.
+    region = region if region is not None else film_region(mask)
+    cut = region.mask
+    ox, oy = (int(round(v)) for v in region.frame.origin)
+    blob, count, (bx, by, w, h) = largest_component(cut)
     if count == 0:
         return None
-    x0, y0, w, h = bbox
+    x0, y0 = bx + ox, by + oy
     side = int(np.ceil(max(w, h) * (1 + 2 * BORDER))) + 2
-    # An integer-aligned square around the largest blob's box, cut from a zero-padded copy.
+    # An integer-aligned square around the largest blob's box, from a zero-padded cut.
     sx = x0 + (w - side) // 2
     sy = y0 + (h - side) // 2
-    padded = np.pad(m, side)
-    square = padded[sy + side : sy + 2 * side, sx + side : sx + 2 * side]
+    padded = np.pad(cut, side)
+    square = padded[sy - oy + side : sy - oy + 2 * side, sx - ox + side : sx - ox + 2 * side]
     scale = GRID / side
     interp = cv2.INTER_AREA if side > GRID else cv2.INTER_LINEAR
     occupancy = cv2.resize(square.astype(np.float32), (GRID, GRID), interpolation=interp)
     # The signed distance is the core region's own field, read at the canonical pixel centres
     # (its exact transform is reproducible; OpenCV's differs by ~1e-6 px from run to run).
-    region = region if region is not None else film_region(m)
     centres = (np.arange(GRID) + 0.5) / scale - 0.5
     grid = np.stack(np.meshgrid(sx + centres, sy + centres), -1)
     reach = 0.5 * rules.probe_length + rules.edge_clearance
@@ -137,6 +140,6 @@ def frame_mask(
         sep_px=float(sep_px),
         area_px=float(blob.sum()),
         components=count,
-        bbox=bbox,
+        bbox=(x0, y0, w, h),
     )
 

@@ -53,43 +53,54 @@ def _far_enough(cand: np.ndarray, accepted: Sequence[Pose], rules: ContactRules)
     return keep
 
 
+def _first_passing(cand, cost, region, accepted, rules) -> Pose | None:
+    """The lowest-cost candidate that passes the core check (trying at most MAX_CHECKS)."""
+    for i in np.argsort(cost, kind="stable")[:MAX_CHECKS]:
+        moved = Pose(float(cand[i, 0]), float(cand[i, 1]), float(cand[i, 2]))
+        if check_contact(moved, region, accepted, rules):
+            return moved
+    return None
+
+
 def repair(
     poses: Sequence[Pose],
     region: MaskRegion,
     rules: ContactRules,
     target: Pose | None = None,
-    step: float | None = None,
 ) -> list[Pose]:
     """Contacts that all pass the core check, in order; each invalid one is moved to the
     nearest passing pose (tip displacement), or dropped when none passes.
 
     ``rules`` are in the region's units (pixels). A non-finite pose is moved from ``target``
-    (if given) instead, else the deepest candidates are tried. The result may hold fewer
-    poses than given.
+    (if given) instead, else the deepest candidates are tried. When nothing near passes, a
+    finer grid is searched deepest first: on a film with barely room for a contact, the few
+    poses that fit lie between the coarse grid's. The result may hold fewer poses than given.
     """
     accepted: list[Pose] = []
-    grid: np.ndarray | None = None
-    step = step or max(1.0, rules.min_separation / 2)
+    coarse: np.ndarray | None = None
+    fine: np.ndarray | None = None
+    step = max(1.0, rules.min_separation / 2)
+    tip = 0.5 * rules.probe_length * math.pi / 180.0  # tip travel per degree of yaw
     for pose in poses:
         if pose.is_finite() and check_contact(pose, region, accepted, rules):
             accepted.append(pose)
             continue
-        if grid is None:
-            grid = _candidates(region, rules, step, yaw_step=4.0)
+        if coarse is None:
+            coarse = _candidates(region, rules, step, yaw_step=4.0)
         want = pose if pose.is_finite() else target
-        cand = grid[_far_enough(grid, accepted, rules)]
-        if len(cand) == 0:
-            continue
+        cand = coarse[_far_enough(coarse, accepted, rules)]
         if want is None or not want.is_finite():
             cost = -cand[:, 3]  # nothing to stay near: the deepest first
         else:
-            tip = 0.5 * rules.probe_length * math.pi / 180.0
             yaw = np.clip(want.theta_deg, rules.yaw_min_deg, rules.yaw_max_deg)
             cost = np.hypot(cand[:, 0] - want.x, cand[:, 1] - want.y)
             cost += tip * np.abs(cand[:, 2] - yaw)
-        for i in np.argsort(cost, kind="stable")[:MAX_CHECKS]:
-            moved = Pose(float(cand[i, 0]), float(cand[i, 1]), float(cand[i, 2]))
-            if check_contact(moved, region, accepted, rules):
-                accepted.append(moved)
-                break
+        moved = _first_passing(cand, cost, region, accepted, rules)
+        if moved is None:
+            if fine is None:
+                fine = _candidates(region, rules, max(0.5, step / 2), yaw_step=2.0)
+            cand = fine[_far_enough(fine, accepted, rules)]
+            moved = _first_passing(cand, -cand[:, 3], region, accepted, rules)
+        if moved is not None:
+            accepted.append(moved)
     return accepted

@@ -102,3 +102,15 @@ def test_hull_coverage_and_scores_on_a_hand_made_case():
     assert (s.k, s.valid, s.angular_var) == (3, 1, 0.0)  # the missing third counts invalid
     summary = summarise([s, score_film(mask, [inside], 1, MM_PER_PX, RULES)])
     assert summary.valid_rate == pytest.approx(2 / 4) and summary.all_valid_rate == 0.5
+
+
+def test_repair_finds_the_few_poses_that_fit_a_film_with_barely_room():
+    import cv2
+
+    # A 5.6 x 2.6 mm ellipse at 22 deg: only contacts close to its long axis fit, between
+    # the coarse search grid's 4-degree steps.
+    mask = np.zeros((200, 200), np.uint8)
+    cv2.ellipse(mask, (100, 100), (24, 11), 22, 0, 360, 1, -1)
+    fixed = repair([Pose(100.0, 100.0, 0.0)], film_region(mask), PX_RULES)
+    assert len(fixed) == 1 and all(check_contacts(fixed, MaskRegion(mask), PX_RULES))
+    assert abs(fixed[0].theta_deg - 22) < 3

@@ -111,14 +111,12 @@ def segments_cross(a1: np.ndarray, b1: np.ndarray, a2: np.ndarray, b2: np.ndarra
 
 def segment_distance(a1: np.ndarray, b1: np.ndarray, a2: np.ndarray, b2: np.ndarray) -> np.ndarray:
     """Shortest distance between segments ``a1b1`` and ``a2b2``; zero where they cross."""
-    d = np.minimum.reduce(
-        [
-            point_segment_distance(a1, a2, b2),
-            point_segment_distance(b1, a2, b2),
-            point_segment_distance(a2, a1, b1),
-            point_segment_distance(b2, a1, b1),
-        ]
-    )
+    a1, b1, a2, b2 = np.broadcast_arrays(*(np.asarray(v, float) for v in (a1, b1, a2, b2)))
+    # Each endpoint against the other segment, in one vectorised call (this runs per contact
+    # pair in every check, so its fixed cost matters).
+    d = point_segment_distance(
+        np.stack([a1, b1, a2, b2]), np.stack([a2, a2, a1, a1]), np.stack([b2, b2, b1, b1])
+    ).min(axis=0)
     return np.where(segments_cross(a1, b1, a2, b2), 0.0, d)
 
 
@@ -172,17 +170,32 @@ def sample_bilinear(
     px = frame.to_px(pts)
     h, w = raster.shape
     x, y = px[..., 0], px[..., 1]
-    x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
-    y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+    x0 = np.clip(np.floor(x).astype(np.intp), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(np.intp), 0, h - 2)
     fx, fy = np.clip(x - x0, 0.0, 1.0), np.clip(y - y0, 0.0, 1.0)
-    val = (
-        raster[y0, x0] * (1 - fx) * (1 - fy)
-        + raster[y0, x0 + 1] * fx * (1 - fy)
-        + raster[y0 + 1, x0] * (1 - fx) * fy
-        + raster[y0 + 1, x0 + 1] * fx * fy
-    )
+    flat = raster.ravel()
+    i = y0 * w + x0
+    top = flat[i] + fx * (flat[i + 1] - flat[i])
+    bottom = flat[i + w] + fx * (flat[i + w + 1] - flat[i + w])
+    val = top + fy * (bottom - top)
     off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
     return np.where(off, outside, val)
+
+
+def exact_edt(binary: np.ndarray) -> np.ndarray:
+    """Exact Euclidean distance from each nonzero pixel to the nearest zero one (float64).
+
+    OpenCV's exact transform is several times faster than SciPy's but returns float32, whose
+    last bit varied between calls here. Distances between pixel centres are square roots of
+    integers, so rounding the squared float32 result recovers the integer exactly (its error is
+    ~1e-4, far below 0.5) and the float64 root is then bit-for-bit reproducible and equal to
+    SciPy's.
+    """
+    import cv2
+
+    d = cv2.distanceTransform(np.ascontiguousarray(binary, np.uint8), cv2.DIST_L2,
+                              cv2.DIST_MASK_PRECISE)
+    return np.sqrt(np.rint(np.square(d, dtype=np.float64)))
 
 
 class MaskRegion:
@@ -193,18 +206,17 @@ class MaskRegion:
     """
 
     def __init__(self, mask: np.ndarray, frame: PixelFrame | None = None) -> None:
-        from scipy.ndimage import distance_transform_edt
-
         m = np.asarray(mask) != 0
         if m.ndim != 2:
             raise ValueError("a mask region needs a 2-D mask")
         self.mask = m
         self.frame = frame or PixelFrame()
         # Pad so pixels on the array border count as next to the outside.
-        padded = np.pad(m, 1)
-        inside = distance_transform_edt(padded) - 0.5
-        outside = distance_transform_edt(~padded) - 0.5
-        self._sdf = np.where(padded, inside, -outside)[1:-1, 1:-1]
+        padded = np.pad(m, 1).astype(np.uint8)
+        inside = exact_edt(padded) - 0.5
+        # An empty mask has no inside to measure from: everything is far outside.
+        outside = exact_edt(1 - padded) - 0.5 if m.any() else np.full(padded.shape, 1e9)
+        self._sdf = np.where(padded != 0, inside, -outside)[1:-1, 1:-1]
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
         """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""
@@ -280,12 +292,15 @@ def check_contact(
         return Verdict(False, "contact leaves the film")
     if clear < rules.edge_clearance - _EPS:
         return Verdict(False, f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})")
-    for i, other in enumerate(others):
-        oa, ob = other.endpoints(rules.probe_length)
-        gap = float(segment_distance(a, b, oa, ob))
-        if gap < rules.min_separation - _EPS:
+    if others:
+        ends = [o.endpoints(rules.probe_length) for o in others]
+        starts, stops = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
+        gaps = segment_distance(a, b, starts, stops)
+        close = np.flatnonzero(gaps < rules.min_separation - _EPS)
+        if len(close):
+            i = int(close[0])
             return Verdict(
-                False, f"contact {gap:.3g} from contact {i} (needs {rules.min_separation:g})"
+                False, f"contact {gaps[i]:.3g} from contact {i} (needs {rules.min_separation:g})"
             )
     return Verdict(True)
 

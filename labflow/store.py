@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.geometry import Pose
+from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose, Region
 from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
 
 DB_NAME = "store.sqlite"
@@ -36,6 +36,9 @@ CREATE TABLE IF NOT EXISTS sessions (
 CREATE TABLE IF NOT EXISTS films (
     batch TEXT NOT NULL, id TEXT NOT NULL, cx REAL, cy REAL, metadata TEXT NOT NULL,
     PRIMARY KEY (batch, id));
+CREATE TABLE IF NOT EXISTS film_regions (
+    batch TEXT NOT NULL, id TEXT NOT NULL, kind TEXT NOT NULL, frame TEXT NOT NULL,
+    shape TEXT NOT NULL, data BLOB NOT NULL, PRIMARY KEY (batch, id));
 CREATE TABLE IF NOT EXISTS targets (
     batch TEXT NOT NULL, seq INTEGER NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
     x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
@@ -134,6 +137,48 @@ class Store:
                     "INSERT OR IGNORE INTO films VALUES (?, ?, ?, ?, ?)",
                     (batch, f.id, f.centroid[0], f.centroid[1], json.dumps(f.metadata)),
                 )
+                self._record_region(batch, f.id, f.region)
+
+    def _record_region(self, batch: str, film_id: str, region: Region) -> None:
+        # Masks are bit-packed (a 200 x 200 film is 5 kB); other region kinds are not kept.
+        if isinstance(region, MaskRegion):
+            kind, frame = "mask", {"origin": list(region.frame.origin),
+                                   "mm_per_px": region.frame.mm_per_px}
+            shape, data = list(region.mask.shape), np.packbits(region.mask).tobytes()
+        elif isinstance(region, PolygonRegion):
+            kind, frame = "polygon", {}
+            shape, data = list(region.vertices.shape), region.vertices.astype("<f8").tobytes()
+        else:
+            return
+        self.db.execute(
+            "INSERT OR IGNORE INTO film_regions VALUES (?, ?, ?, ?, ?, ?)",
+            (batch, film_id, kind, json.dumps(frame), json.dumps(shape), data),
+        )
+
+    def film_objects(self) -> list[tuple[str, Film]]:
+        """``(batch, Film)`` for every recorded film, regions rebuilt from what was stored.
+
+        A film whose region kind is not kept has ``region`` None.
+        """
+        regions = {}
+        for batch, fid, kind, frame, shape, data in self.db.execute(
+            "SELECT batch, id, kind, frame, shape, data FROM film_regions"
+        ):
+            dims = tuple(json.loads(shape))
+            if kind == "mask":
+                bits = np.unpackbits(np.frombuffer(data, np.uint8), count=int(np.prod(dims)))
+                fr = json.loads(frame)
+                regions[batch, fid] = MaskRegion(
+                    bits.reshape(dims).astype(bool),
+                    PixelFrame(tuple(fr["origin"]), float(fr["mm_per_px"])),
+                )
+            else:
+                regions[batch, fid] = PolygonRegion(np.frombuffer(data, "<f8").reshape(dims))
+        return [
+            (f["batch"], Film(f["id"], regions.get((f["batch"], f["id"])), (f["cx"], f["cy"]),
+                              f["metadata"]))
+            for f in self.films()
+        ]
 
     def films(self) -> list[dict[str, Any]]:
         rows = self.db.execute("SELECT batch, id, cx, cy, metadata FROM films ORDER BY rowid")
@@ -225,6 +270,18 @@ class Store:
             if with_arrays:
                 row["arrays"] = self.arrays(mid)
             yield row
+
+    def measurement_objects(self, batch: str | None = None) -> list[Measurement]:
+        """Stored measurements (arrays included) as :class:`Measurement`, in commit order."""
+        return [
+            Measurement(
+                film=r["film"], pose_index=r["pose"], pose=Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]),
+                status=r["status"], valid=r["valid"], reason=r["reason"], fields=r["fields"],
+                arrays=r["arrays"], t_sim=r["t_sim"] or 0.0,
+            )
+            for r in self.measurements(with_arrays=True)
+            if batch is None or r["batch"] == batch
+        ]
 
     def arrays(self, measurement_id: int) -> dict[str, np.ndarray]:
         rows = self.db.execute(

@@ -130,3 +130,24 @@ def test_rules_scale_to_pixels():
     px = ContactRules().in_units(1 / 0.117)
     assert px.probe_length == pytest.approx(4.5 / 0.117)
     assert px.yaw_max_deg == 44.0
+
+
+def test_exact_distance_transform_equals_scipy_and_repeats():
+    from scipy.ndimage import distance_transform_edt
+
+    from labflow.geometry import exact_edt
+
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[:120, :130]
+    for _ in range(20):
+        cx, cy, r = rng.uniform(20, 100), rng.uniform(20, 100), rng.uniform(3, 50)
+        mask = np.pad(((xx - cx) ** 2 + (yy - cy) ** 2 < r**2) ^ (rng.random(xx.shape) < 0.03), 1)
+        for binary in (mask, ~mask):
+            ours = exact_edt(binary.astype(np.uint8))
+            assert np.array_equal(ours, distance_transform_edt(binary))
+            assert np.array_equal(ours, exact_edt(binary.astype(np.uint8)))
+
+
+def test_empty_mask_region_is_outside_everywhere():
+    region = MaskRegion(np.zeros((10, 10), bool))
+    assert (region.signed_distance(np.array([[5.0, 5.0], [0.0, 0.0]])) < -100).all()

@@ -31,6 +31,7 @@ from pydantic import BaseModel
 
 from labflow import __version__
 from labflow import clock as clocks
+from labflow.analysis import AnalysisHub
 from labflow.plugins import Registry, get_registry
 from labflow.progress import Progress
 from labflow.protocols import Event, Film, Measurement, MeasurementSchema, RunInfo, Target
@@ -268,9 +269,12 @@ class StageContext:
 
     def record_films(self, batch: str, films: Sequence[Film]) -> None:
         self._engine.store.record_films(batch, films)
+        self._engine.analysis.films(batch, films)
 
     def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]:
-        return self._engine.store.record_targets(batch, targets)
+        recorded = self._engine.store.record_targets(batch, targets)
+        self._engine.analysis.targets(batch, recorded)
+        return recorded
 
     def done(self, batch: str) -> set[tuple[str, int]]:
         return self._engine.store.done(batch)
@@ -407,6 +411,7 @@ class Engine:
         self.store: Store = None  # type: ignore[assignment]
         self.info: RunInfo = None  # type: ignore[assignment]
         self.hub = SinkHub({})
+        self.analysis = AnalysisHub({}, self.publish, clock.now, self._committed)
         self._pause = asyncio.Event()
         self._resume = asyncio.Event()
         self._stop_requested = False
@@ -478,6 +483,10 @@ class Engine:
         self.graph.registry.hook.labflow_measurement_stored(run=self.info, measurement=m)
         self.progress.advance(self.clock.now())
         self.publish(Event("measurement", {"batch": batch, "measurement": m}, self.clock.now()))
+        self.analysis.measured(batch, m)
+
+    def _committed(self, batch: str) -> list[Measurement]:
+        return self.store.measurement_objects(batch)
 
     # -- make safe --
 
@@ -559,6 +568,11 @@ class Engine:
                 self.hub.detached[spec.plugin] = str(exc)
         self.hub.sinks.update(sinks)
 
+    def _open_analysers(self) -> None:
+        for i, spec in enumerate(self.graph.recipe.analysis):
+            factory = self.graph.registry.get("analyser", spec.plugin)
+            self.analysis.analysers[f"{spec.plugin}#{i}"] = instantiate(factory, spec.params)
+
     async def run(self) -> Outcome:
         """Run the graph to the end, a stop or a failure; always make safe; write the summary."""
         wall0 = time.monotonic()
@@ -581,6 +595,7 @@ class Engine:
                         raise
                     outcome = State.STOPPED
                 finally:
+                    await self.analysis.drain()
                     self.hub.finish()
                     await sink_task
             except Exception as exc:
@@ -594,6 +609,7 @@ class Engine:
                     error = "; ".join(problems)
                 self.hub.close()
         self.state = outcome
+        self.analysis.write(self.run_dir)
         self.store.end_session(time.monotonic() - wall0, self.clock.now() - sim0, outcome.value)
         summary = self.summary(outcome, error)
         self.graph.registry.hook.labflow_run_finished(run=self.info, summary=summary)
@@ -613,6 +629,7 @@ class Engine:
             self.info.schema = self.effector.schema
         self.store.save_schema(self.info.schema)
         self._open_sinks()
+        self._open_analysers()
         self.graph.registry.hook.labflow_run_started(run=self.info)
         self.publish(Event("run_started", {"run_dir": str(self.run_dir)}, self.clock.now()))
 
@@ -668,6 +685,8 @@ class Engine:
             summary["error"] = error
         if self.hub.detached:
             summary["detached_sinks"] = self.hub.detached
+        if self.analysis.detached:
+            summary["detached_analysers"] = self.analysis.detached
         return summary
 
 

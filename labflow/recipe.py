@@ -63,6 +63,11 @@ class SinkSpec(_Model):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
+class AnalyserSpec(_Model):
+    plugin: str = Field(description="registered analyser name")
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
 class GridSpec(_Model):
     rows: int = Field(ge=1, le=1000)
     cols: int = Field(ge=1, le=1000)
@@ -159,6 +164,9 @@ class Recipe(_Model):
     output: OutputSpec = Field(default_factory=OutputSpec)
     clock: ClockSpec = Field(default_factory=ClockSpec)
     stream: StreamSpec = Field(default_factory=StreamSpec)
+    analysis: list[AnalyserSpec] = Field(
+        default_factory=list, description="analysers run as each film and slide completes"
+    )
 
 
 class LoadedRecipe:
@@ -312,6 +320,8 @@ def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecip
         users.append((("pipeline", i), stage.devices))
     for i, sink in enumerate(r.stream.sinks):
         _check_plugin(loaded, registry, "sink", sink.plugin, sink.params, ("stream", "sinks", i))
+    for i, spec in enumerate(r.analysis):
+        _check_plugin(loaded, registry, "analyser", spec.plugin, spec.params, ("analysis", i))
     for path, devices in users:
         for role, device in devices.items():
             if device not in r.devices:

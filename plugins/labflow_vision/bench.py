@@ -67,8 +67,9 @@ HEADER = ("frames", "n", "films", "found", "spurious", "IoU median", "IoU p10", 
           "unassigned")
 
 
-def _calibrate(model: Any, seeds: int, views: int) -> tuple[Any, list[tuple]]:
-    """The bench's own calibration (pair seed 0) and one row per pair seed."""
+def _calibrate(model: Any, seeds: int, views: int) -> tuple[Any, list[tuple], float]:
+    """The bench's own calibration (pair seed 0), one row per pair seed, and the held-out RMS
+    pooled over every pair of every seed."""
     from labflow_sim.fixtures import checkerboard_views, point_pairs
     from labflow_vision.calibration import calibrate, calibrate_intrinsics
     from labflow_vision.mesh import rms
@@ -76,7 +77,7 @@ def _calibrate(model: Any, seeds: int, views: int) -> tuple[Any, list[tuple]]:
     boards = checkerboard_views(model, n_views=views, seed=101)
     intr = calibrate_intrinsics([(f"board {i}", v.image) for i, v in enumerate(boards)],
                                 (9, 6), 5.0)
-    rows, first = [], None
+    rows, first, pooled = [], None, []
     grid = np.stack(np.meshgrid(np.linspace(10, model.size[0] - 11, 40),
                                 np.linspace(10, model.size[1] - 11, 26)), -1).reshape(-1, 2)
     for seed in range(seeds):
@@ -88,8 +89,10 @@ def _calibrate(model: Any, seeds: int, views: int) -> tuple[Any, list[tuple]]:
         field_err = np.linalg.norm(cal.to_mm(grid) - model.pixel_to_robot(grid), axis=1)
         rows.append((seed, cal.report["loo_rms_mm"], cal.report["loo_max_mm"],
                      round(rms(held), 4), round(float(np.sqrt(np.mean(field_err ** 2))), 4),
-                     round(float(field_err.max()), 4), "yes" if cal.mesh else "no"))
-    return first, rows
+                     round(float(field_err.max()), 4), "yes" if cal.mesh else "no",
+                     cal.report["plane_model"]))
+        pooled.extend(cal.report["loo_errors_mm"])
+    return first, rows, rms(np.array(pooled))
 
 
 def _frame_tally(slide: Any, camera: Any, frame: np.ndarray, cal: Any, seg: Any,
@@ -169,8 +172,8 @@ class VisionBenchmark:
 
     def configure(self, p: argparse.ArgumentParser) -> None:
         p.add_argument("--seeds", type=int, default=3, help="slides per layout (default 3)")
-        p.add_argument("--pair-seeds", type=int, default=8,
-                       help="calibration point-pair draws (default 8)")
+        p.add_argument("--pair-seeds", type=int, default=24,
+                       help="calibration point-pair draws (default 24)")
         p.add_argument("--views", type=int, default=12, help="checkerboard views (default 12)")
         p.add_argument("--random-looks", type=int, default=2,
                        help="random looks per slide, besides the default and a preset (2)")
@@ -195,14 +198,15 @@ class VisionBenchmark:
         cv2.setNumThreads(2)
         t0 = time.perf_counter()
         first = SimCamera(Slide.generate(SlideConfig(seed=0)))
-        cal, cal_rows = _calibrate(first.model, args.pair_seeds, args.views)
+        cal, cal_rows, pooled = _calibrate(first.model, args.pair_seeds, args.views)
         print(format_table(("pair seed", "held-out RMS mm", "held-out max mm",
                             "held-out RMS vs true marks mm", "field RMS vs truth mm",
-                            "field max mm", "mesh"), cal_rows))
+                            "field max mm", "mesh", "plane model"), cal_rows))
         loo = [r[1] for r in cal_rows]
-        print(f"held-out RMS over pair seeds: median {np.median(loo):.4f} mm, worst "
-              f"{max(loo):.4f} mm (target <= {TARGETS['loo_rms_mm']}); "
-              f"{args.views} board views, 15 pairs, sigma 0.05 mm\n")
+        print(f"held-out RMS pooled over {len(loo) * 15} held-out pairs: {pooled:.4f} mm "
+              f"(target <= {TARGETS['loo_rms_mm']}); per pair seed: median {np.median(loo):.4f}"
+              f" mm, worst {max(loo):.4f} mm; {args.views} board views, 15 pairs, "
+              "sigma 0.05 mm\n")
 
         seg = ClassicalSegmenter()
         groups: dict[str, Tally] = {}
@@ -246,7 +250,8 @@ class VisionBenchmark:
             ("10th-percentile IoU", float(np.percentile(iou, 10)), ">=", TARGETS["p10_iou"]),
             ("films found", total.found / max(total.films, 1), ">=", TARGETS["found"]),
             ("spurious segments", total.spurious, "<=", TARGETS["spurious"]),
-            ("worst held-out RMS, mm", max(loo), "<=", TARGETS["loo_rms_mm"]),
+            ("held-out RMS, mm, all pair draws pooled", pooled, "<=", TARGETS["loo_rms_mm"]),
+            ("held-out RMS, mm, worst single draw", max(loo), "<=", TARGETS["loo_rms_mm"]),
         ]
         timing = _timing(timing_frames, cal, seg, args.repeats)
         verdicts.append(("seconds per frame", timing[0][1], "<=", TARGETS["seconds"]))

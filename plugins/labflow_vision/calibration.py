@@ -7,7 +7,11 @@ The chain from a raw camera pixel to the robot frame (mm) is
 * ``K`` and ``dist`` (the paper's K_cam->img) come from checkerboard photos
   (``cv2.findChessboardCornersSB``, ``cv2.calibrateCamera``). Without boards the chain starts
   at the homography, and the mesh has to carry the lens distortion too (badly: prefer boards).
-* ``H`` (K_img->robot) is fitted to taught image/robot point pairs on the slide plane.
+* ``H`` (K_img->robot) is fitted to taught image/robot point pairs on the slide plane. With a
+  calibrated lens it is first fitted as the plane's pose seen through ``K`` (6 parameters: a
+  rigid, metric robot frame) and as a free homography (8: also absorbs axis scale and skew of
+  a gantry); leave-one-out error picks, preferring the pose, whose fewer parameters carry
+  less of the pairs' jogging noise into the map.
 * The mesh (:mod:`labflow_vision.mesh`) corrects the smooth residual that ``H`` leaves.
 
 A :class:`Calibration` is a pixel map: ``to_mm(px)`` and ``to_px(mm)`` on (..., 2) arrays.
@@ -233,9 +237,30 @@ def fit_homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return H / H[2, 2]
 
 
-def plane_fit(src: np.ndarray, dst: np.ndarray, smoothing: float | None):
-    """A predictor undistorted px -> mm: homography, plus a mesh unless ``smoothing`` is None."""
-    H = fit_homography(src, dst)
+def pose_homography(src: np.ndarray, dst: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The homography undistorted px -> plane mm of a plane seen by a pinhole camera ``K``.
+
+    Six parameters (the plane's rotation and offset) from ``cv2.solvePnP``, which minimises
+    the image-side error; looking down at a slide the map is close to a uniform scale, so that
+    is the robot-side error too, up to the scale.
+    """
+    import cv2
+
+    obj = np.column_stack([dst, np.zeros(len(dst))]).astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, np.asarray(src, np.float64), K, None,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    R, _ = cv2.Rodrigues(rvec)
+    H = np.linalg.inv(K @ np.column_stack([R[:, 0], R[:, 1], tvec.ravel()]))
+    if not ok or not np.all(np.isfinite(H)):
+        raise UsageError("no camera pose fits these point pairs (degenerate layout)")
+    return H / H[2, 2]
+
+
+def plane_fit(src: np.ndarray, dst: np.ndarray, smoothing: float | None,
+              K: np.ndarray | None = None):
+    """A predictor undistorted px -> mm: the plane map (a pose through ``K`` if given, else a
+    free homography), plus a mesh unless ``smoothing`` is None."""
+    H = fit_homography(src, dst) if K is None else pose_homography(src, dst, K)
     pred = apply_homography(H, src)
     mesh = None if smoothing is None else meshes.ResidualMesh(pred, dst - pred, smoothing)
 
@@ -402,8 +427,18 @@ def calibrate(image_px: np.ndarray, robot_mm: np.ndarray, size: tuple[int, int],
         if lens is not None and refine:
             lens = refine_radial(lens, px, mm)
         und = lens.undistort(px) if lens else px
-        smoothing = meshes.choose_smoothing(und, mm, plane_fit) if mesh else None
-        return lens, plane_fit(und, mm, smoothing), smoothing
+        fit = plane_fit
+        if lens is not None:
+            def pose_fit(s: np.ndarray, d: np.ndarray, smoothing: float | None) -> Any:
+                return plane_fit(s, d, smoothing, lens.K)
+
+            free = meshes.rms(meshes.loo_errors(und, mm, plane_fit, None))
+            posed = meshes.rms(meshes.loo_errors(und, mm, pose_fit, None))
+            fit = plane_fit if free < 0.95 * posed else pose_fit  # the pose unless clearly worse
+        smoothing = meshes.choose_smoothing(und, mm, fit) if mesh else None
+        predict = fit(und, mm, smoothing)
+        predict.model = "homography" if fit is plane_fit else "pose"  # type: ignore[attr-defined]
+        return lens, predict, smoothing
 
     n = len(image_px)
     held_out = np.empty((n, 2))
@@ -424,6 +459,7 @@ def calibrate(image_px: np.ndarray, robot_mm: np.ndarray, size: tuple[int, int],
         "loo_errors_mm": np.round(held_out, 5).tolist(),  # per pair: re-teach the worst
         "fit_rms_mm": round(meshes.rms(fit(und) - robot_mm), 5),
         "mesh": smoothing is not None,
+        "plane_model": fit.model,
     }
     if intrinsics is not None:
         report["board_rms_px"] = round(intrinsics.rms_px, 4)

@@ -125,6 +125,8 @@ class CalibrateCommand:
             ("held-out RMS, mm (leave-one-out)", r["loo_rms_mm"]),
             ("held-out max, mm", f"{r['loo_max_mm']:.4g} (pair {worst + 1})"),
             ("held-out RMS, homography only, mm", r["homography_only_loo_rms_mm"]),
+            ("plane model", {"pose": "plane pose through K (6 parameters)",
+                             "homography": "free homography (8 parameters)"}[r["plane_model"]]),
             ("mesh", f"thin-plate spline, smoothing {cal.mesh.smoothing:g}" if cal.mesh
              else "none (it did not help held-out pairs)"),
             ("scale at centre, mm/px", cal.mm_per_px()),

@@ -66,6 +66,22 @@ def test_pairs_give_the_robot_frame_within_their_noise(camera, intrinsics):
     assert np.abs(cal.to_px(cal.to_mm(px)) - px).max() < 1e-6
 
 
+def test_the_plane_model_follows_the_bench(camera, intrinsics):
+    """A rigid, metric gantry is fitted as the plane's pose (6 parameters); one whose X axis
+    is 2 % long and not square to Y needs the free homography, and gets it."""
+    m = camera.model
+    pairs = point_pairs(m, 15, 0.02, seed=4)
+    rigid = calibrate(pairs.image_px, pairs.robot_mm, m.size, intrinsics, mesh=False)
+    assert rigid.report["plane_model"] == "pose"
+    gantry = np.array([[1.02, 0.01], [0.0, 1.0]])  # robot mm = gantry @ plane mm
+    skewed = pairs.robot_mm @ gantry.T
+    cal = calibrate(pairs.image_px, skewed, m.size, intrinsics, mesh=False)
+    assert cal.report["plane_model"] == "homography"
+    px = _field_grid(m.size)
+    err = np.linalg.norm(cal.to_mm(px) - m.pixel_to_robot(px) @ gantry.T, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 0.05
+
+
 def test_radial_refinement_uses_the_pairs_to_fix_a_loose_lens(camera, intrinsics):
     m = camera.model
     # A lens whose k2 is far off but known to be uncertain: the pairs, which reach the

@@ -78,6 +78,10 @@ class DeviceGuard:
 
     The lock is re-entrant for the task that holds it, so a method may call another one, and
     :meth:`hold` lets one task keep the device across several calls.
+
+    A device made of independent parts names the methods that drive other parts in
+    ``separately_guarded``; each of those runs under a lock of its own instead. (The simulated
+    lab presents the next slide to the camera while the bed still holds the last one.)
     """
 
     def __init__(self, name: str, device: Any) -> None:
@@ -85,6 +89,7 @@ class DeviceGuard:
         self._lock = asyncio.Lock()
         self._owner: asyncio.Task | None = None
         self._depth = 0
+        self._part_locks: dict[str, asyncio.Lock] = {}
 
     @property
     def unwrapped(self) -> Any:
@@ -112,6 +117,15 @@ class DeviceGuard:
         value = getattr(self._device, attr)
         if not inspect.iscoroutinefunction(value):
             return value
+        if attr in getattr(self._device, "separately_guarded", ()):
+            part = self._part_locks.setdefault(attr, asyncio.Lock())
+
+            @functools.wraps(value)
+            async def part_guarded(*args: Any, **kwargs: Any) -> Any:
+                async with part:
+                    return await value(*args, **kwargs)
+
+            return part_guarded
 
         @functools.wraps(value)
         async def guarded(*args: Any, **kwargs: Any) -> Any:
@@ -246,6 +260,7 @@ class StageContext:
         self.devices = {role: engine.devices[name] for role, name in node.spec.devices.items()}
         self.all_devices = engine.devices
         self.log = logging.getLogger(f"labflow.stage.{node.label}")
+        self._outbox: asyncio.Queue | None = None
 
     def rng(self, salt: str = "") -> np.random.Generator:
         """A generator seeded by the recipe's seed, the stage and ``salt``: reproducible."""
@@ -289,27 +304,46 @@ class StageContext:
         """Commit a measurement durably, then tell hooks and sinks."""
         await self._engine.record(batch, m)
 
+    async def wait_downstream(self) -> None:
+        """Wait until the next stage has finished with every item this stage emitted.
+
+        (An item is finished when that stage asks for the next one.) A ``load_slide`` stage
+        uses this to exchange a slide only once the last one is fully measured.
+        """
+        if self._outbox is not None:
+            await self._outbox.join()
+
 
 _END = object()
 
 
 class _Inbox:
-    """Iterates a queue up to the end marker, remembering whether it got there."""
+    """Iterates a queue up to the end marker, remembering whether it got there.
+
+    An item counts as done (``task_done``) when the stage asks for the next one, so an
+    upstream stage can wait until everything it emitted has been fully handled.
+    """
 
     def __init__(self, queue: asyncio.Queue) -> None:
         self.queue = queue
         self.ended = False
+        self._holding = False
 
     def __aiter__(self) -> _Inbox:
         return self
 
     async def __anext__(self) -> Any:
+        if self._holding:
+            self._holding = False
+            self.queue.task_done()
         if self.ended:
             raise StopAsyncIteration
         item = await self.queue.get()
         if item is _END:
+            self.queue.task_done()
             self.ended = True
             raise StopAsyncIteration
+        self._holding = True
         return item
 
 
@@ -646,6 +680,7 @@ class Engine:
         self, node: StageNode, inbox: asyncio.Queue | None, outbox: asyncio.Queue | None
     ) -> None:
         ctx = StageContext(self, node)
+        ctx._outbox = outbox
 
         async def emit(item: Any) -> None:
             if outbox is not None:

@@ -206,6 +206,18 @@ class Camera(Protocol):
 
 
 @runtime_checkable
+class SlideHandler(Protocol):
+    """Exchanges substrates: an operator at a prompt, a slide-handling robot, a simulator.
+
+    ``present`` brings batch's slide under the camera (returns metadata kept with its image);
+    ``load`` puts that slide on the measuring bed, once the previous one is done with.
+    """
+
+    async def present(self, batch: str) -> dict[str, Any]: ...
+    async def load(self, batch: str) -> None: ...
+
+
+@runtime_checkable
 class Segmenter(Protocol):
     """Finds films in an image."""
 

@@ -118,10 +118,21 @@ class Gantry:
     pos: np.ndarray = field(default_factory=lambda: np.zeros(4))
     block: Block | None = None
 
-    def __post_init__(self) -> None:
+    def _set_ceiling(self) -> None:
         g = self.slide.glass_mm
         u, v = np.meshgrid(np.linspace(g[0], g[2], 41), np.linspace(g[1], g[3], 41))
         self._ceiling = float(np.max(self.slide.surface.z(u, v))) + _FILM_MAX_MM
+
+    def load(self, slide: Slide) -> None:
+        """Put another slide on the bed; refused while the probe touches anything."""
+        if self._touching or self.probe().closed:
+            raise RuntimeError("the slide cannot be exchanged with the probe down")
+        self.slide = slide
+        self._set_ceiling()
+        self._memo = None
+
+    def __post_init__(self) -> None:
+        self._set_ceiling()
         self._closed = False
         self._touching = False
         self._damaged = False

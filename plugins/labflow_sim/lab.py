@@ -7,6 +7,13 @@ A recipe declares it first and points real drivers at its addresses::
       motion: {plugin: marlin, params: {port: "${lab.marlin}"}}
       smu:    {plugin: keithley, params: {resource: "${lab.keithley}"}}
 
+It is also a slide handler (the ``SlideHandler`` protocol) for campaigns: ``present(batch)``
+puts a fresh slide (the next seed) under the camera at the imaging station, which holds one
+slide; ``load(batch)`` moves the presented slide onto the probe bed, taking
+``slide_exchange_s`` of modelled time. The slide the lab opens with is on the bed and under
+the camera already, so a one-slide recipe never calls either; each presented slide's truth is
+written to ``<truth>/slides/<batch>/``.
+
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
 ``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only) and ``truth``
 (the truth directory, with ``events.jsonl``). Tests and benchmarks reach the physics through
@@ -52,10 +59,18 @@ def camera_at(address: str) -> Any:
 class SimLab:
     """Slide, truth log, gantry and the four wire simulators, opened and closed together."""
 
+    # The imaging station and the bed are separate places: presenting the next slide waits for
+    # the bed to take the last one, so the two must not share the device's lock.
+    separately_guarded = ("present", "load")
+
     def __init__(self, config: SimConfig | None = None, truth_dir: str | Path | None = None,
                  truth_maps: bool = True, truth_camera: bool = False,
-                 in_process: bool = True) -> None:
+                 in_process: bool = True, slide_exchange_s: float = 30.0) -> None:
         self.config = config or SimConfig()
+        self.slide_exchange_s = slide_exchange_s
+        self._presented: dict[str, Any] = {}  # batch -> slide at the imaging station
+        self._loaded: set[str] = set()
+        self._station_free: asyncio.Event | None = None
         self.truth_dir = Path(truth_dir) if truth_dir else None
         self.truth_maps, self.truth_camera = truth_maps, truth_camera
         self.in_process = in_process  # clients on this loop: hand them every byte at once
@@ -118,7 +133,57 @@ class SimLab:
             "truth": str(truth_dir),
         }
         self._open = True
+        self._truth_dir = truth_dir
+        self._camera_address = camera
+        self._opened_slide: Any = self.slide  # presented as the first batch
+        self._station_free = asyncio.Event()
         self.truth.record("lab_open", clock.get().now(), seed=seed, addresses=self.addresses)
+
+    # -- slide exchange (the SlideHandler protocol) --
+
+    async def present(self, batch: str) -> dict[str, Any]:
+        """Put batch's slide under the camera, once the last one presented has been loaded."""
+        from labflow_sim.render import SimCamera
+        from labflow_sim.slide import Slide
+
+        if batch in self._presented:
+            raise ValueError(f"slide '{batch}' was presented already")
+        if self._presented:
+            assert self._station_free is not None
+            await self._station_free.wait()  # the imaging station holds one slide
+            self._station_free.clear()
+        if self._opened_slide is not None:
+            slide, self._opened_slide = self._opened_slide, None
+        else:
+            cfg = self.config.slide
+            seed = cfg.seed + len(self._presented)
+            slide = await asyncio.to_thread(Slide.generate, cfg.model_copy(update={"seed": seed}))
+            look = self.config.resolve_look(seed)
+            _CAMERAS[self._camera_address] = SimCamera(slide, self.config.camera, look)
+        self._presented[batch] = slide
+        await asyncio.to_thread(dump_truth, slide, self._truth_dir / "slides" / batch,
+                                None, self.truth_maps)
+        self.truth.record("slide_presented", clock.get().now(), batch=batch,
+                          seed=slide.config.seed)
+        return {"slide_seed": slide.config.seed}
+
+    async def load(self, batch: str) -> None:
+        """Move batch's presented slide onto the probe bed (the probe must be up)."""
+        slide = self._presented.get(batch)
+        if slide is None:
+            raise ValueError(f"slide '{batch}' was never presented to the camera")
+        if batch in self._loaded:
+            return
+        if slide is not self.slide:
+            self.gantry.load(slide)  # refuses with the probe down, before any time passes
+            await clock.get().sleep(self.slide_exchange_s)
+            slide.log = self.truth
+            self.slide = slide
+            self.camera = camera_at(self._camera_address)
+        self._loaded.add(batch)
+        assert self._station_free is not None
+        self._station_free.set()
+        self.truth.record("slide_loaded", clock.get().now(), batch=batch, seed=slide.config.seed)
 
     def _port(self, name: str) -> PtyPort:
         assert self._dir is not None
@@ -182,6 +247,7 @@ LabParams = create_model(
     truth_dir=(str | None, Field(None, description="keep the truth here (default: a temp dir)")),
     truth_maps=(bool, Field(True, description="write maps.npz (about 2 s)")),
     truth_camera=(bool, Field(False, description="write camera.json and labels.png")),
+    slide_exchange_s=(float, Field(30.0, ge=0, description="modelled time to exchange slides")),
     **_SECTIONS,
 )
 
@@ -201,9 +267,11 @@ def lab_config(config: str | None = None, seed: int | None = None,
 
 
 def make_lab(config: str | None = None, seed: int | None = None, truth_dir: str | None = None,
-             truth_maps: bool = True, truth_camera: bool = False, **sections: Any) -> SimLab:
+             truth_maps: bool = True, truth_camera: bool = False, slide_exchange_s: float = 30.0,
+             **sections: Any) -> SimLab:
     """The ``sim-lab`` device: the whole simulated lab, opened in-process by the run."""
-    return SimLab(lab_config(config, seed, **sections), truth_dir, truth_maps, truth_camera)
+    return SimLab(lab_config(config, seed, **sections), truth_dir, truth_maps, truth_camera,
+                  slide_exchange_s=slide_exchange_s)
 
 
 make_lab.Params = LabParams  # type: ignore[attr-defined]
@@ -228,7 +296,7 @@ class SimCameraDevice:
         self.camera = camera_at(self.address)
 
     async def capture(self) -> np.ndarray:
-        if self.camera is None:
-            await self.open()
+        # Looked up each time: a campaign's lab puts a new slide under the camera.
+        self.camera = camera_at(self.address)
         await clock.get().sleep(self.exposure_s)
         return await self.camera.capture()

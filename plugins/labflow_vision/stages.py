@@ -38,7 +38,11 @@ class CaptureParams(BaseModel):
 
 
 class CaptureStage:
-    """A source stage: ``count`` frames from the device in role ``camera``."""
+    """A source stage: ``count`` frames from the device in role ``camera``, one batch each.
+
+    With a device in role ``handler`` (a ``SlideHandler``), each batch's slide is first
+    presented to the camera, so a campaign images slide after slide.
+    """
 
     Params = CaptureParams
 
@@ -52,11 +56,14 @@ class CaptureStage:
         from labflow_vision.imageio import as_bgr8
 
         camera = ctx.device("camera")
+        handler = ctx.devices.get("handler")
         for i in range(self.count):
             await ctx.checkpoint()
+            batch = str(i)
+            meta = dict(await handler.present(batch)) if handler is not None else {}
             pixels = as_bgr8(await camera.capture(), "camera frame")
-            image = Image(pixels, None, {"batch": str(i)})
-            await ctx.publish("image", batch=str(i), image=image, stage="capture")
+            image = Image(pixels, None, {**meta, "batch": batch})
+            await ctx.publish("image", batch=batch, image=image, stage="capture")
             await emit(image)
 
 

@@ -1,0 +1,54 @@
+# The paper's 24-hour campaign on the simulated lab: slide after slide (each a new seed, a new
+# experimental cycle) until about 3,000 measurements: 29 slides x 35 films x 3 poses plans 3,045
+# contacts, fewer where three do not fit on a film. Each slide is imaged at the camera station
+# while the one before it is still being measured, so vision, pose prediction and planning of
+# slide n+1 overlap the measurement of slide n; the load_slide stage exchanges the slides (here
+# the simulated lab, 30 s each; on a bench the operator-slides device or a slide-robot plugin)
+# only once the last pose of the previous slide is stored. The run is resumable like any other:
+# `labflow run recipes/photoconductivity-campaign.yaml --resume --out DIR`.
+name: photoconductivity-campaign
+description: 24-hour photoconductivity campaign, 29 slides of drop-cast MAPb(Br1-xIx)3 gradients (simulated)
+seed: 0
+clock:
+  simulated: true
+  time_scale: 100000
+devices:
+  lab:
+    plugin: sim-lab
+    params: {seed: 0, truth_maps: false, slide_exchange_s: 30}
+  camera:
+    plugin: sim-camera
+    params: {address: "${lab.camera}"}
+  motion:
+    plugin: marlin
+    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
+  meter:
+    plugin: keithley2400
+    params: {resource: "${lab.keithley}", mode: buffered}
+  light:
+    plugin: led-board
+    params: {port: "${lab.leds}"}
+effector:
+  plugin: fourpoint
+  devices: {motion: motion, meter: meter, light: light}
+  params: {v_start: -40, v_stop: 40, points: 40}
+layout:
+  # 5 x 7 drops at 10 mm pitch around the slide centre (60, 45) mm, iodide fraction x
+  # running from 0 (MAPbBr3) to 1 (MAPbI3) along the array.
+  grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}
+  metadata:
+    composition: {linspace: [0, 1]}
+pipeline:
+  - {stage: capture, devices: {camera: camera, handler: lab}, params: {count: 29}}
+  - {stage: rectify, params: {calibration: simulated-bench}}
+  - {stage: segment}
+  - {stage: predict_poses, params: {k: 3}}
+  - {stage: plan, devices: {motion: motion}, params: {metric: time}}
+  - {stage: load_slide, devices: {handler: lab}}
+  - {stage: measure}
+stream:
+  sinks:
+    - plugin: rerun
+      params: {x_array: voltage, value_field: g_ph_S, trend_key: composition}
+output:
+  dir: runs

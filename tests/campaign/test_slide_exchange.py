@@ -1,0 +1,95 @@
+"""A two-slide campaign: slides exchanged by the load_slide stage, the next imaged early."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labflow.geometry import Pose
+from labflow.store import Store
+from labflow_sim.truth import load_slide
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def two_slides(tmp_path: Path) -> Path:
+    text = (ROOT / "recipes" / "photoconductivity-campaign.yaml").read_text()
+    lab = f'seed: 0, truth_maps: false, truth_dir: "{tmp_path / "truth"}", '
+    lab += "slide: {rows: 2, cols: 4},"
+    small = text.replace("seed: 0, truth_maps: false,", lab, 1)
+    small = small.replace("grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}",
+                          "grid: {rows: 2, cols: 4, pitch_mm: 10, origin_mm: [45, 40]}")
+    small = small.replace("params: {count: 29}", "params: {count: 2}")
+    assert small.count("rows: 2") == 2 and "count: 2}" in small
+    path = tmp_path / "campaign-small.yaml"
+    path.write_text(small)
+    return path
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("exchange")
+    proc = subprocess.run(
+        [sys.executable, "-m", "labflow", "run", str(two_slides(tmp)), "--out", str(tmp / "run")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    store = Store(tmp / "run")
+    rows = list(store.measurements())
+    store.close()
+    events = [json.loads(line) for line in (tmp / "truth" / "events.jsonl").open()]
+    return rows, events, tmp / "truth"
+
+
+def test_each_slide_is_measured_on_its_own_physics(campaign):
+    rows, _, truth = campaign
+    assert {r["batch"] for r in rows} == {"0", "1"}
+    for batch in ("0", "1"):
+        slide = load_slide(truth / "slides" / batch)
+        valid = [r for r in rows if r["batch"] == batch and r["valid"]]
+        assert len(valid) >= 8
+        for r in valid:
+            a, b = Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]).endpoints(4.5)
+            truth_g = float(slide.conductance_along(a, b)[1])
+            assert abs(r["fields"]["g_ph_S"] / truth_g - 1) < 0.05, (batch, r["film"])
+    # The two slides really differ, so agreeing with each is a real check.
+    s0, s1 = (load_slide(truth / "slides" / b) for b in ("0", "1"))
+    assert s0.config.seed != s1.config.seed
+
+
+def test_the_next_slide_is_imaged_during_measurement_and_loaded_after_it(campaign):
+    rows, events, _ = campaign
+    t = {(e["kind"], e.get("batch")): e["t_sim"] for e in events
+         if e["kind"] in ("slide_presented", "slide_loaded")}
+    last_of_first = max(r["t_sim"] for r in rows if r["batch"] == "0")
+    first_of_second = min(r["t_sim"] for r in rows if r["batch"] == "1")
+    assert t["slide_presented", "1"] < last_of_first  # vision of slide 1 overlaps slide 0
+    assert last_of_first < t["slide_loaded", "1"] < first_of_second
+    # The exchange happened with the probe up: the swap falls between a lift and a touchdown.
+    ups = [e["t_sim"] for e in events if e["kind"] == "lift"]
+    downs = [e["t_sim"] for e in events if e["kind"] == "touchdown"]
+    assert len(ups) == len(downs) >= 16
+    swap = t["slide_loaded", "1"]
+    assert not any(d <= swap <= u for d, u in zip(downs, ups, strict=True))
+
+
+def test_a_slide_cannot_be_exchanged_with_the_probe_down():
+    from labflow_sim.gantry import Gantry
+    from labflow_sim.head import ProbeHead
+    from labflow_sim.slide import Slide, SlideConfig
+
+    slide = Slide.generate(SlideConfig(seed=0, rows=1, cols=1))
+    gantry = Gantry(slide, ProbeHead(), log=None)
+    x, y = slide.films[0].outline.center
+    gantry.pos = np.array([x, y, -1.0, 0.0])  # pressed into the slide
+    with pytest.raises(RuntimeError, match="probe down"):
+        gantry.load(Slide.generate(SlideConfig(seed=1, rows=1, cols=1)))
+    gantry.pos = np.array([x, y, 20.0, 0.0])
+    other = Slide.generate(SlideConfig(seed=1, rows=1, cols=1))
+    gantry.load(other)
+    assert gantry.slide is other

@@ -108,6 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulated seconds per wall second (simulated devices only)",
     )
     p.add_argument("--dry-run", action="store_true", help="print the stage graph; touch nothing")
+    p.add_argument(
+        "--viewer",
+        choices=("file", "web", "native"),
+        default=None,
+        help="file: run.rrd only (the default); web: also serve a web viewer on 127.0.0.1 and "
+        "print its URL; native: also open the native viewer",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("export", help="write a run's measurements as CSV")

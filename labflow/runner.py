@@ -48,9 +48,34 @@ def new_run_dir(parent: str | Path, name: str) -> Path:
     return path
 
 
+def apply_viewer(loaded: recipes.LoadedRecipe, viewer: str) -> None:
+    """Point the recipe's rerun sinks at ``viewer``, adding one if the recipe has none.
+
+    Only the parsed recipe changes, never its text, so the recipe hash (and --resume) hold.
+    """
+    from labflow.plugins import get_registry
+
+    if "rerun" not in get_registry().names("sink"):
+        raise UsageError("--viewer needs the rerun sink, which is not installed")
+    stream = loaded.recipe.stream
+    sinks = [
+        s.model_copy(update={"params": {**s.params, "viewer": viewer}})
+        if s.plugin == "rerun"
+        else s
+        for s in stream.sinks
+    ]
+    if not any(s.plugin == "rerun" for s in sinks):
+        sinks.append(recipes.SinkSpec(plugin="rerun", params={"viewer": viewer}))
+    loaded.recipe = loaded.recipe.model_copy(
+        update={"stream": stream.model_copy(update={"sinks": sinks})}
+    )
+
+
 def main(args: argparse.Namespace) -> int:
     _setup_logging()
     loaded = recipes.load_checked(args.recipe)
+    if getattr(args, "viewer", None) and not args.dry_run:
+        apply_viewer(loaded, args.viewer)
     graph = compile_recipe(loaded)
     if args.dry_run:
         print(graph.describe())
@@ -60,7 +85,9 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--time-scale applies only to recipes with a simulated clock")
     if args.time_scale is not None and not args.time_scale > 0:
         raise UsageError("--time-scale must be positive")
-    clock = clocks.make(spec.simulated, args.time_scale or spec.time_scale)
+    # A real clock has no time scale (the recipe's default one is for simulated runs).
+    clock = clocks.make(spec.simulated, (args.time_scale or spec.time_scale) if spec.simulated
+                        else None)
     if args.resume:
         run_dir = Path(args.resume)
         if not run_dir.is_dir():

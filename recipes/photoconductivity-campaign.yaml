@@ -49,6 +49,14 @@ pipeline:
 stream:
   sinks:
     - plugin: rerun
-      params: {x_array: voltage, value_field: g_ph_S, trend_key: composition}
+      params:
+        x_array: voltage
+        value_field: g_ph_S
+        trend_key: composition
+        differences: {i_photo: [i_light, i_dark]}
+analysis:
+  # Per film: a Gaussian-interpolated G_ph map, median and spread, a non-uniformity flag;
+  # per slide: G_ph against composition. Computed as each film completes (docs/analysis.md).
+  - {plugin: film-maps, params: {value_field: g_ph_S, trend_key: composition}}
 output:
   dir: runs

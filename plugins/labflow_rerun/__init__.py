@@ -10,3 +10,10 @@ def labflow_register_sinks() -> dict:
     from labflow_rerun.sink import RerunSink
 
     return {"rerun": RerunSink}
+
+
+@hookimpl
+def labflow_register_commands() -> dict:
+    from labflow_rerun.view import ViewCommand
+
+    return {"view": ViewCommand()}

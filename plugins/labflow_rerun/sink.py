@@ -1,15 +1,28 @@
-"""`rerun` sink: films, contacts, path, probe, curves and values, logged as the run happens.
+"""`rerun` sink: films, contacts, path, probe, curves, maps and trends, logged as the run happens.
 
 Everything is drawn in the robot frame (mm). A contact is drawn as its segment, coloured by
 state: planned (grey), measured (green), flagged (orange), skipped or failed (red). Curves are
 every declared array plotted against one of them (``x_array``), on a timeline of that array's
-values; each measurement also logs its ``value_field`` on the ``measurement`` timeline, and,
-when ``trend_key`` names film metadata, a point of value against that metadata.
+values (e.g. ``voltage (mV)``), plus any ``differences`` (e.g. photocurrent = lit - dark). Each
+measurement also logs its ``value_field`` and, when ``trend_key`` names film metadata, a point
+of value against that metadata. Analysis events add each film's map under the slide, its
+analysed median on the trend, and the slide's trend line.
+
+Timelines: ``measurement`` (index) and ``sim_time`` on everything but the curves, to scrub
+through the run. Rerun plots against the active timeline only, so the curve timeline is the
+default one, and everything else is also pinned at its 0: the live view then shows the slide,
+the curves and the trend together.
+
+The recording always goes to ``run.rrd``; ``viewer: web`` or ``native`` also streams it to a
+viewer child process (see :mod:`labflow_rerun.viewer`). A viewer that fails is detached with one
+warning and the recording goes on.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import sys
 from pathlib import Path
 from typing import Any, Literal
 
@@ -17,6 +30,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from labflow.protocols import Event, Film, Measurement, RunInfo
+from labflow_rerun import viewer as viewers
+from labflow_rerun.colour import colourise
+
+log = logging.getLogger("labflow.rerun")
 
 COLOURS = {
     "planned": (150, 150, 150, 255),
@@ -26,15 +43,33 @@ COLOURS = {
     "failed": (220, 50, 50, 255),
 }
 X_SCALE = 1000  # timeline sequences are integers: an x array in V becomes mV steps
+PIN = 0  # where non-curve data sits on the curve timeline (latest-at shows it from there on)
+MAP_RANGE = (0.5, 1.5)  # a film's map is coloured from 0.5x to 1.5x its own median
+MAP_DRAW_ORDER = -5.0  # above the slide image (-10), below outlines, contacts and the path
+# The viewer draws an image of opacity 1 without blending (alpha ignored: NaN would be black),
+# and defaults to 0.5 when images overlap. So: the slide opaque, the maps just below 1.
+SLIDE_OPACITY, MAP_OPACITY = 1.0, 0.99
+# The trend's axes differ in scale (composition 0..1 against decades of G_ph), so its marks are
+# sized in screen points (negative radii), not in scene units.
+TREND_POINT_R, TREND_MEDIAN_R, TREND_LINE_R = -2.0, -5.0, -1.5
+FLUSH_S = 5.0  # a dead viewer must not hold up the end of a run
 
 
 class RerunParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    viewer: Literal["file", "native"] = Field("file", description="record run.rrd, or spawn")
+    viewer: Literal["file", "web", "native"] = Field(
+        "file", description="run.rrd only, or also a web viewer on 127.0.0.1, or a native one"
+    )
+    web_port: int = Field(
+        viewers.DEFAULT_WEB_PORT, ge=0, le=65535, description="web viewer port (0: any free)"
+    )
     x_array: str | None = Field(None, description="array on the curves' x axis")
     value_field: str | None = Field(None, description="scalar field to plot per contact")
     trend_key: str | None = Field(None, description="film metadata for the trend plot's x")
     log_value: bool = Field(True, description="plot log10 of the value in the trend")
+    differences: dict[str, tuple[str, str]] = Field(
+        default_factory=dict, description="extra curves: name -> [array a, array b], a - b"
+    )
 
 
 class RerunSink:
@@ -51,55 +86,93 @@ class RerunSink:
         self.p = p
         self.rr = rr
         arrays = list(run.schema.arrays)
-        self.x_array = p.x_array or (arrays[0] if arrays else None)
+        if arrays and p.x_array is not None and p.x_array not in arrays:
+            log.warning(
+                "rerun: x_array %r is not one of %s; using %r", p.x_array, arrays, arrays[0]
+            )
+        self.x_array = p.x_array if p.x_array in arrays else (arrays[0] if arrays else None)
         self.y_arrays = [a for a in arrays if a != self.x_array]
         fields = [k for k, v in run.schema.fields.items() if v.type == "float"]
         self.value_field = p.value_field or (fields[0] if fields else None)
-        self.rec = rr.RecordingStream("labflow", recording_id=str(Path(run.run_dir).resolve()))
-        self.path = _next_free(Path(run.run_dir) / "run.rrd")
-        if p.viewer == "native":
-            self.rec.spawn(default_blueprint=default_blueprint())
-        else:
-            self.rec.save(self.path, default_blueprint=default_blueprint())
+        self.run_dir = Path(run.run_dir)
+        self.rec = rr.RecordingStream("labflow", recording_id=str(self.run_dir.resolve()))
+        self.path = _next_free(self.run_dir / "run.rrd")
+        self.viewer = self._start_viewer()
+        sinks: list[Any] = [rr.FileSink(self.path)]
+        if self.viewer is not None:
+            sinks.append(rr.GrpcSink(self.viewer.grpc_url))
+        unit = run.schema.arrays[self.x_array].unit if self.x_array else ""
+        self.curve_timeline = _axis_name(self.x_array, unit) if self.x_array else None
+        trend = f"{self.value_field or 'value'} vs {p.trend_key}" if p.trend_key else "trend"
+        blueprint = default_blueprint([*self.y_arrays, *p.differences], trend, self.curve_timeline)
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        if self.viewer is not None and self.viewer.url:
+            print(f"labflow: web viewer at {self.viewer.url}", file=sys.stderr, flush=True)
         self.films: dict[tuple[str, str], Film] = {}
         self.contact_mm = 1.0
         self.count = 0
-        self.trend: dict[str, list[float]] = {}
+        self.t_sim = 0.0
+        self.imaged: set[str] = set()
+        self.current: str | None = None
+        self.held: dict[str, list[tuple[Any, tuple]]] = {}
+        self.retired: set[str] = set()
+        self.trend: dict[tuple[str, str], list[float]] = {}
+
+    def _start_viewer(self) -> viewers.ViewerProcess | None:
+        """The viewer child the params ask for, or None; a failure is one warning, not fatal."""
+        try:
+            if self.p.viewer == "web":
+                return viewers.start_web(web_port=self.p.web_port)
+            if self.p.viewer == "native":
+                return viewers.start_native()
+        except viewers.ViewerError as exc:
+            log.warning("%s; viewer detached, still recording %s", exc, self.path)
+        return None
 
     # -- events --
 
     def handle(self, event: Event) -> None:
         handler = getattr(self, f"_on_{event.kind}", None)
         if handler is not None:
+            self.t_sim = event.t_sim
             self.rec.set_time("sim_time", duration=event.t_sim)
+            if self.curve_timeline:
+                self.rec.set_time(self.curve_timeline, sequence=PIN)
             handler(**event.data)
 
-    def _on_films(self, batch: str, films: list[Film], image: Any = None) -> None:
-        rr = self.rr
-        if image is not None and image.frame is not None:
-            rgb = np.ascontiguousarray(image.pixels[..., ::-1])
-            frame = image.frame
-            ox, oy = (o - 0.5 * frame.mm_per_px for o in frame.origin)
-            self.rec.log(
-                f"slide/{batch}/image",
-                rr.Transform3D(translation=[ox, oy, 0], scale=frame.mm_per_px),
-                static=True,
-            )
-            self.rec.log(f"slide/{batch}/image", rr.Image(rgb), static=True)
+    # Handlers take ``**_``: publishers may add keys (the segment stage adds labels, warnings).
+
+    def _on_image(self, batch: str, image: Any, **_: Any) -> None:
+        """The camera pipeline's images: the rectified one (with a frame) is the slide."""
+        if self._on_stage(batch, self._slide_image, image):
+            self._slide_image(batch, image)
+
+    def _on_films(self, batch: str, films: list[Film], image: Any = None, **_: Any) -> None:
         for film in films:
             self.films[(batch, film.id)] = film
+        if self._on_stage(batch, self._draw_films, films, image):
+            self._draw_films(batch, films, image)
+
+    def _draw_films(self, batch: str, films: list[Film], image: Any = None) -> None:
+        self._slide_image(batch, image)
+        for film in films:
             outline = _outline(film)
             if outline is not None:
                 self.rec.log(
                     f"slide/{batch}/films/{film.id}",
-                    rr.LineStrips2D([outline], labels=[film.id], radii=0.05),
-                    static=True,
+                    self.rr.LineStrips2D([outline], labels=[film.id], radii=0.05),
                 )
 
     def _on_plan(
-        self, batch: str, targets: list, start: Any = None, contact_mm: float | None = None
+        self,
+        batch: str,
+        targets: list,
+        start: Any = None,
+        contact_mm: float | None = None,
+        **_: Any,
     ) -> None:
         rr = self.rr
+        self._bring_on(batch)
         self.contact_mm = contact_mm or self.contact_mm
         for t in targets:
             self._contact(batch, t.film, t.index, t.pose, "planned")
@@ -110,19 +183,115 @@ class RerunSink:
             f"slide/{batch}/path", rr.LineStrips2D([path], radii=0.03, colors=[(80, 140, 255, 200)])
         )
 
-    def _on_measurement(self, batch: str, measurement: Measurement) -> None:
+    def _on_measurement(self, batch: str, measurement: Measurement, **_: Any) -> None:
         rr, m = self.rr, measurement
         self.rec.set_time("measurement", sequence=self.count)
+        self._bring_on(batch)
         self.count += 1
         self._contact(batch, m.film, m.pose_index, m.pose, m.status)
         self.rec.log(f"slide/{batch}/probe", rr.Points2D([[m.pose.x, m.pose.y]], radii=0.3))
         self._curves(batch, m)
         value = m.fields.get(self.value_field) if self.value_field else None
         if m.valid and isinstance(value, int | float) and math.isfinite(value):
-            self.rec.log(f"values/{self.value_field}", rr.Scalars(value))
-            self._trend(batch, m.film, float(value))
+            self.rec.send_columns(  # explicit timelines: a value is not a point on a curve
+                f"values/{self.value_field}",
+                indexes=[
+                    rr.TimeColumn("measurement", sequence=[self.count - 1]),
+                    rr.TimeColumn("sim_time", duration=[self.t_sim]),
+                ],
+                columns=rr.Scalars.columns(scalars=[value]),
+            )
+            self._trend_point(batch, m.film, float(value))
+
+    def _on_film_analysis(
+        self,
+        batch: str,
+        film: str,
+        median: float,
+        flagged: bool = False,
+        flag_reason: str | None = None,
+        metadata: dict | None = None,
+        map: dict | None = None,
+        **_: Any,
+    ) -> None:
+        if map is not None and self._on_stage(batch, self._map, film, map, median):
+            self._map(batch, film, map, median)
+        x = self._trend_x(batch, film, metadata)
+        y = self._trend_y(median)
+        if x is None or y is None:
+            return
+        label = f"{film}: {flag_reason or 'flagged'}" if flagged else film
+        self.rec.log(
+            f"trend/{batch}/medians/{film}",
+            self.rr.Points2D(
+                [[x, y]],
+                radii=TREND_MEDIAN_R,
+                colors=[COLOURS["flagged"] if flagged else (0, 0, 0, 255)],
+                labels=[label],
+                show_labels=flagged,
+            ),
+        )
+
+    def _on_slide_analysis(self, batch: str, trend: dict, **_: Any) -> None:
+        line = []
+        for x, median, _film in sorted(trend.get("points", ()), key=lambda p: p[0]):
+            y = self._trend_y(median)
+            if y is not None and math.isfinite(x):
+                line.append([float(x), y])
+        if len(line) < 2:
+            return
+        rho = trend.get("spearman")
+        label = f"slide {batch}: Spearman {rho:.2f}" if rho is not None else f"slide {batch}"
+        self.rec.log(
+            f"trend/{batch}/line",
+            self.rr.LineStrips2D(
+                [line], radii=TREND_LINE_R, colors=[(80, 140, 255, 255)], labels=[label]
+            ),
+        )
+
+    # -- one slide on the stage --
+    #
+    # The slide view shows the slide being measured. A later slide's image and films (processed
+    # early, while this one is measured) are held until its plan or first measurement; then
+    # the previous slide is cleared (at that point of the timelines, so replaying shows it).
+
+    def _on_stage(self, batch: str, draw: Any, *args: Any) -> bool:
+        """Whether ``batch`` is on the stage; if it is yet to come, hold ``draw(batch, *args)``."""
+        if self.current is None:
+            self.current = batch
+        if batch == self.current:
+            return True
+        if batch not in self.retired:
+            self.held.setdefault(batch, []).append((draw, args))
+        return False  # a retired slide's late map: not drawn over the next slide
+
+    def _bring_on(self, batch: str) -> None:
+        if batch == self.current:
+            return
+        if self.current is not None:
+            self.rec.log(f"slide/{self.current}", self.rr.Clear(recursive=True))
+            self.retired.add(self.current)
+        self.current = batch
+        for draw, args in self.held.pop(batch, []):
+            draw(batch, *args)
 
     # -- pieces --
+
+    def _slide_image(self, batch: str, image: Any) -> None:
+        """A rectified image, placed in the robot frame by its pixel frame; once per batch."""
+        if image is None or getattr(image, "frame", None) is None or batch in self.imaged:
+            return
+        self.imaged.add(batch)
+        pixels = np.asarray(image.pixels)
+        if pixels.ndim == 3 and pixels.shape[2] == 3:
+            pixels = pixels[..., ::-1]  # cameras give BGR
+        frame = image.frame
+        ox, oy = (o - 0.5 * frame.mm_per_px for o in frame.origin)  # pixel (0,0)'s corner
+        path = f"slide/{batch}/image"
+        transform = self.rr.Transform3D(translation=[ox, oy, 0], scale=frame.mm_per_px)
+        self.rec.log(path, transform)
+        picture = self.rr.Image(np.ascontiguousarray(pixels), opacity=SLIDE_OPACITY)
+        self.rec.log(path, picture)
 
     def _contact(self, batch: str, film: str, index: int, pose: Any, state: str) -> None:
         a, b = pose.endpoints(self.contact_mm)
@@ -142,38 +311,83 @@ class RerunSink:
         if x.ndim != 1 or not len(x):
             return
         steps = np.round(x * X_SCALE).astype(np.int64)
-        for name in self.y_arrays:
-            y = np.asarray(m.arrays.get(name, ()), float)
+        curves = {name: m.arrays.get(name, ()) for name in self.y_arrays}
+        for name, (a, b) in self.p.differences.items():
+            if a in m.arrays and b in m.arrays:
+                curves[name] = np.asarray(m.arrays[a], float) - np.asarray(m.arrays[b], float)
+        for name, values in curves.items():
+            y = np.asarray(values, float)
             if y.shape != x.shape:
                 continue
             self.rec.send_columns(
                 f"curves/{name}/{batch}/{m.film}/{m.pose_index}",
-                indexes=[self.rr.TimeColumn(f"{self.x_array} x{X_SCALE}", sequence=steps)],
+                indexes=[self.rr.TimeColumn(self.curve_timeline, sequence=steps)],
                 columns=self.rr.Scalars.columns(scalars=y),
             )
 
-    def _trend(self, batch: str, film_id: str, value: float) -> None:
-        film = self.films.get((batch, film_id))
+    def _trend_x(self, batch: str, film_id: str, metadata: dict | None = None) -> float | None:
+        """The trend's x for a film: its ``trend_key`` metadata, when that is a number."""
         key = self.p.trend_key
-        if film is None or key is None or not isinstance(film.metadata.get(key), int | float):
+        film = self.films.get((batch, film_id))
+        if metadata is None and film is not None:
+            metadata = film.metadata
+        x = (metadata or {}).get(key) if key else None
+        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+            return None
+        return float(x)
+
+    def _trend_y(self, value: float) -> float | None:
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            return None
+        if not self.p.log_value:
+            return float(value)
+        return math.log10(value) if value > 0 else None  # no log of a non-positive value
+
+    def _trend_point(self, batch: str, film_id: str, value: float) -> None:
+        x, y = self._trend_x(batch, film_id), self._trend_y(value)
+        if x is None or y is None:
             return
-        y = math.log10(value) if self.p.log_value and value > 0 else value
-        x = float(film.metadata[key])
-        self.trend.setdefault(film_id, []).append(y)
+        values = self.trend.setdefault((batch, film_id), [])
+        values.append(y)
         self.rec.log(
-            f"trend/points/{film_id}",
-            self.rr.Points2D([[x, v] for v in self.trend[film_id]], radii=0.004),
+            f"trend/{batch}/points/{film_id}",
+            self.rr.Points2D([[x, v] for v in values], radii=TREND_POINT_R),
         )
+        # the running median; the film's analysis, when it comes, replaces it
         self.rec.log(
-            f"trend/medians/{film_id}",
+            f"trend/{batch}/medians/{film_id}",
             self.rr.Points2D(
-                [[x, float(np.median(self.trend[film_id]))]], radii=0.01, colors=[(0, 0, 0, 255)]
+                [[x, float(np.median(values))]], radii=TREND_MEDIAN_R, colors=[(0, 0, 0, 255)]
             ),
         )
 
+    def _map(self, batch: str, film: str, grid: dict, median: float) -> None:
+        """The film's map as an image in the robot frame, coloured relative to its median."""
+        values = np.asarray(grid["values"], dtype=float)
+        if values.ndim != 2 or not np.isfinite(values).any():
+            return
+        ref = median if isinstance(median, int | float) and median > 0 else np.nanmedian(values)
+        if ref > 0:
+            lo, hi = MAP_RANGE[0] * ref, MAP_RANGE[1] * ref
+        else:  # a map of non-positive values: span what is there
+            lo, hi = float(np.nanmin(values)), float(np.nanmax(values))
+            hi = hi if hi > lo else lo + 1.0
+        mm = float(grid["mm_per_px"])
+        ox, oy = (float(o) - 0.5 * mm for o in grid["origin_mm"])  # pixel (0,0)'s corner
+        path = f"slide/{batch}/maps/{film}"
+        self.rec.log(path, self.rr.Transform3D(translation=[ox, oy, 0], scale=mm))
+        rgba = colourise(values, lo, hi)
+        self.rec.log(path, self.rr.Image(rgba, opacity=MAP_OPACITY, draw_order=MAP_DRAW_ORDER))
+
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush(timeout_sec=FLUSH_S)
+            self.rec.disconnect()
+        finally:
+            if self.viewer is not None:
+                self.viewer.stop()
+                again = f"labflow view {self.run_dir}" + (" --web" if self.viewer.url else "")
+                print(f"labflow: viewer closed with the run; reopen: {again}", file=sys.stderr)
 
 
 def _outline(film: Film) -> list[list[float]] | None:
@@ -196,6 +410,11 @@ def _outline(film: Film) -> list[list[float]] | None:
     c = max(contours, key=len)[:, 0, :].astype(float)
     mm = region.frame.to_mm(c)
     return np.vstack([mm, mm[:1]]).tolist()
+
+
+def _axis_name(array: str, unit: str) -> str:
+    """The curve timeline's name: ``voltage (mV)`` for an array in V, else ``name x1000``."""
+    return f"{array} (m{unit})" if len(unit) == 1 else f"{array} x{X_SCALE}"
 
 
 def _next_free(path: Path) -> Path:

@@ -33,7 +33,7 @@ def small_variant(tmp_path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run_dir(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     recipe = small_variant(tmp)
     proc = subprocess.run(
@@ -41,12 +41,24 @@ def run(tmp_path_factory):
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    store = Store(tmp / "run")
+    (tmp / "stdout.txt").write_text(proc.stdout)
+    return tmp
+
+
+@pytest.fixture(scope="module")
+def run(run_dir):
+    store = Store(run_dir / "run")
     rows = list(store.measurements())
     films = store.films()
     store.close()
-    summary = json.loads((tmp / "run" / "summary.json").read_text())
-    return summary, rows, films, load_slide(tmp / "truth"), proc.stdout
+    summary = json.loads((run_dir / "run" / "summary.json").read_text())
+    stdout = (run_dir / "stdout.txt").read_text()
+    return summary, rows, films, load_slide(run_dir / "truth"), stdout
+
+
+@pytest.fixture(scope="module")
+def analysis(run_dir):
+    return json.loads((run_dir / "run" / "analysis.json").read_text())
 
 
 def test_every_film_is_found_and_named(run):
@@ -73,7 +85,7 @@ def test_photoconductance_matches_the_truth_along_each_contact(run):
         a, b = Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]).endpoints(4.5)
         truth = float(slide.conductance_along(a, b)[1])
         errors.append(abs(r["fields"]["g_ph_S"] / truth - 1))
-    assert np.median(errors) < 0.05 and max(errors) < 0.10
+    assert max(errors) < 0.05
 
 
 def test_photoconductance_rises_with_composition(run):
@@ -93,3 +105,18 @@ def test_the_run_prints_its_directory_and_a_three_line_summary(run):
     lines = stdout.strip().splitlines()
     assert lines[-3].startswith("run: ") and lines[-2].startswith("measurements: ")
     assert lines[-1].startswith("time: ")
+
+
+def test_the_non_uniformity_flag_finds_the_defects_contacts_cross(run, analysis, capsys):
+    from labflow_maps.rates import flag_rates
+
+    *_, slide, _ = run
+    result = analysis["0"]["film-maps#0"]
+    rates = flag_rates(result, slide)
+    with capsys.disabled():
+        print(f"\nflag rates on the small default run: {rates}")
+    # Every defect a contact crossed is found; few clean films are flagged (both reported).
+    assert rates["detection_rate_crossed"] in (None, 1.0)
+    assert rates["false_alarm_rate"] <= 0.15
+    # The per-film maps and the trend came from the run itself, as it went.
+    assert len(result["films"]) == 8 and result["trend"]["spearman"] >= 0.9

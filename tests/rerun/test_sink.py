@@ -55,7 +55,7 @@ def test_a_demo_run_records_films_contacts_path_values_and_trend(tmp_path):
     assert all(rows[p] == 2 for p in contacts)  # drawn planned, then redrawn measured
     assert rows["/slide/0/path"] == 1
     assert rows["/values/reading"] == 36 and rows["/slide/0/probe"] == 36
-    assert {f"/trend/medians/{f}" for f in films} <= set(rows)
+    assert {f"/trend/0/medians/{f}" for f in films} <= set(rows)
 
 
 def test_curves_are_logged_against_the_x_array(tmp_path):

@@ -1,0 +1,40 @@
+"""Helpers for the Rerun tests: read a recording back, build a sink on a small schema."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from labflow.protocols import ArraySpec, FieldSpec, MeasurementSchema, RunInfo
+
+
+def _read(path: Path) -> dict[str, dict[str, list[Any]]]:
+    """entity path -> component (or timeline) name -> one value per row, over all chunks."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[str, list[Any]]] = {}
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        columns = out.setdefault(chunk.entity_path, {})
+        for name in batch.schema.names:
+            if name != "rerun.controls.RowId":
+                columns.setdefault(name, []).extend(batch.column(name).to_pylist())
+    return out
+
+
+@pytest.fixture
+def read_rrd() -> Callable[[Path], dict[str, dict[str, list[Any]]]]:
+    return _read
+
+
+@pytest.fixture
+def probe_run(tmp_path: Path) -> RunInfo:
+    """A run with the four-point probe's shape of data: a G_ph field and three arrays."""
+    schema = MeasurementSchema(
+        fields={"g_ph_S": FieldSpec("float")},
+        arrays={"voltage": ArraySpec("V"), "i_dark": ArraySpec("A"), "i_light": ArraySpec("A")},
+    )
+    return RunInfo(tmp_path, "t", 0, schema)

@@ -69,6 +69,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_new_plugin(args: argparse.Namespace) -> int:
+    from labflow import scaffold
+
+    root = scaffold.generate(args.name, args.kind, args.dir)
+    print(f"{root}: new {scaffold.KINDS[args.kind].label} plugin")
+    print(f"next: pip install -e {root} && pytest {root / 'tests'}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     bench = get_registry().get("benchmark", args.benchmark)
     return int(bench.run(args) or 0)
@@ -121,6 +130,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="run directory")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
     p.set_defaults(func=_cmd_export)
+
+    from labflow.scaffold import KINDS as PLUGIN_KINDS  # stdlib only: keeps --help fast
+
+    p = sub.add_parser("new-plugin", help="generate a working plugin package to start from")
+    p.add_argument("name", help="Python package name, e.g. my_probe (registered as my-probe)")
+    p.add_argument("--kind", required=True, help=", ".join(PLUGIN_KINDS))
+    p.add_argument("--dir", default=".", metavar="D", help="where to create it (default: .)")
+    p.set_defaults(func=_cmd_new_plugin)
 
     registry = get_registry()
     benches = registry.names("benchmark")

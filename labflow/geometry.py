@@ -212,11 +212,13 @@ class MaskRegion:
         self.mask = m
         self.frame = frame or PixelFrame()
         # Pad so pixels on the array border count as next to the outside.
-        padded = np.pad(m, 1).astype(np.uint8)
-        inside = exact_edt(padded) - 0.5
-        # An empty mask has no inside to measure from: everything is far outside.
-        outside = exact_edt(1 - padded) - 0.5 if m.any() else np.full(padded.shape, 1e9)
-        self._sdf = np.where(padded != 0, inside, -outside)[1:-1, 1:-1]
+        padded = np.pad(m, 1).view(np.uint8)
+        # Each transform is zero on the other side, so the signed field is their difference,
+        # shifted half a pixel towards the edge. An empty mask is far outside everywhere.
+        outside = exact_edt(1 - padded) if m.any() else np.full(padded.shape, 1e9)
+        sdf = exact_edt(padded) - outside
+        sdf += np.where(padded != 0, -0.5, 0.5)
+        self._sdf = sdf[1:-1, 1:-1]
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
         """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""

@@ -79,12 +79,12 @@ def film_region(mask: np.ndarray) -> MaskRegion:
     is that of the whole mask; and the canonical square never reaches past the cut.
     """
     m = np.asarray(mask) != 0
-    ys, xs = np.nonzero(m)
-    if len(xs) == 0:
+    bx, by, w, h = cv2.boundingRect(m.view(np.uint8))  # the film pixels' box
+    if w == 0:
         return MaskRegion(m)
-    pad = int(np.ceil(BORDER * max(np.ptp(xs), np.ptp(ys)))) + 4
-    x0, y0 = max(int(xs.min()) - pad, 0), max(int(ys.min()) - pad, 0)
-    x1, y1 = min(int(xs.max()) + pad + 1, m.shape[1]), min(int(ys.max()) + pad + 1, m.shape[0])
+    pad = int(np.ceil(BORDER * (max(w, h) - 1))) + 4
+    x0, y0 = max(bx - pad, 0), max(by - pad, 0)
+    x1, y1 = min(bx + w + pad, m.shape[1]), min(by + h + pad, m.shape[0])
     return MaskRegion(m[y0:y1, x0:x1], PixelFrame(origin=(float(x0), float(y0)), mm_per_px=1.0))
 
 

@@ -69,14 +69,19 @@ class PredictPosesStage:
             groups.setdefault(float(film.crop_frame.mm_per_px), []).append(film)
         for scale, group in groups.items():
             predictor = self._predictor(scale)
-            results = predictor.predict_detailed([f.crop for f in group], self.k)
-            rules: ContactRules = predictor.rules
-            for film, result in zip(group, results, strict=True):
-                poses = [film.crop_frame.pose_to_mm(p) for p in result.poses]
+            crops = [f.crop for f in group]
+            # Any PosePredictor will do; labflow's own also explain what they could not fit.
+            if hasattr(predictor, "predict_detailed"):
+                results = [(r.poses, r.notes) for r in predictor.predict_detailed(crops, self.k)]
+            else:
+                results = [(poses, []) for poses in predictor.predict(crops, self.k)]
+            rules: ContactRules = getattr(predictor, "rules", None) or ContactRules()
+            for film, (crop_poses, result_notes) in zip(group, results, strict=True):
+                poses = [film.crop_frame.pose_to_mm(p) for p in crop_poses]
                 # The crop is a resampled picture of the film: judge again on its own region.
                 verdicts = check_contacts(poses, film.region, rules)
                 kept = [p for p, v in zip(poses, verdicts, strict=True) if v]
-                notes = list(result.notes)
+                notes = list(result_notes)
                 if len(kept) < len(poses):
                     notes.append(f"{len(poses) - len(kept)} pose(s) failed on the film's region")
                 for note in notes:

@@ -1,0 +1,37 @@
+"""predict_poses works with any PosePredictor: just ``predict(masks, k)``, no extras."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from labflow.geometry import MaskRegion, PixelFrame, Pose, check_contacts
+from labflow.protocols import Film
+
+
+class CentreOnly:
+    """A minimal third-party predictor: the centre pose, and one far off the film."""
+
+    def predict(self, masks, k):
+        out = []
+        for m in masks:
+            ys, xs = np.nonzero(m)
+            out.append([Pose(float(xs.mean()), float(ys.mean()), 10.0), Pose(2.0, 2.0, 10.0)])
+        return out
+
+
+def test_a_plain_predictor_gets_its_poses_checked_and_mapped():
+    from labflow_sdcnn.stage import PredictPosesStage
+
+    mm = 0.117
+    yy, xx = np.mgrid[:200, :200]
+    crop = (xx - 99.5) ** 2 + (yy - 99.5) ** 2 < 50**2
+    frame = PixelFrame(origin=(40.0, 30.0), mm_per_px=mm)
+    film = Film("A1", MaskRegion(crop, frame), (40.0 + 99.5 * mm, 30.0 + 99.5 * mm),
+                crop=crop, crop_frame=frame)
+    stage = PredictPosesStage(predictor="centre-only", k=2)
+    stage._by_scale[mm] = CentreOnly()
+    poses = stage.predict([film])["A1"]
+    # The off-film pose is dropped by the core check (default rules); the centre one is
+    # mapped to the robot frame.
+    assert len(poses) == 1 and all(check_contacts(poses, film.region))
+    assert abs(poses[0].x - film.centroid[0]) < 0.01 and abs(poses[0].y - film.centroid[1]) < 0.01

@@ -1,6 +1,9 @@
 """Pose predictors: the self-supervised spatially differentiable CNN and its kin.
 
 Registers the ``sdcnn`` (default), ``refine`` and ``random-search`` pose predictors, the
+paper's architecture ``sdcnn-paper`` and the equal-budget comparison's networks (``sdcnn-equal``
+and the supervised baselines ``mse``, ``mae``, ``huber``, ``poisson``, ``wing``, ``berhu``,
+``barron``), the
 ``labflow poses`` and ``labflow train`` commands, the ``predict_poses`` stage and the
 ``labflow bench poses`` benchmark. Torch and OpenCV load only when one of them is used.
 """
@@ -12,21 +15,26 @@ from typing import Any
 
 from labflow import hookimpl
 
-from .params import RandomSearchParams, RefineParams, SdcnnParams
+from .params import PaperParams, RandomSearchParams, RefineParams, SdcnnParams
 
 
-def _lazy(class_name: str, params: type) -> Callable[..., Any]:
+def _lazy(class_name: str, params: type, **fixed: Any) -> Callable[..., Any]:
     """A factory that imports the predictor module (torch, cv2) only when called."""
 
     def factory(**kwargs: Any) -> Any:
         from . import predictors
 
-        return getattr(predictors, class_name)(**kwargs)
+        return getattr(predictors, class_name)(**fixed, **kwargs)
 
     factory.Params = params  # type: ignore[attr-defined]
     factory.__name__ = class_name
     factory.__doc__ = f"Build a {class_name}."
     return factory
+
+
+# The equal-budget comparison (docs/benchmarks.md): the SDCNN trained at k = 3 beside the
+# seven supervised baselines, all of the default architecture.
+COMPARISON = ("sdcnn-equal", "mse", "mae", "huber", "poisson", "wing", "berhu", "barron")
 
 
 @hookimpl
@@ -35,6 +43,8 @@ def labflow_register_pose_predictors() -> dict[str, Callable[..., Any]]:
         "sdcnn": _lazy("SdcnnPredictor", SdcnnParams),
         "refine": _lazy("RefinePredictor", RefineParams),
         "random-search": _lazy("RandomSearchPredictor", RandomSearchParams),
+        "sdcnn-paper": _lazy("PaperPredictor", PaperParams),
+        **{name: _lazy("ComparisonPredictor", SdcnnParams, name=name) for name in COMPARISON},
     }
 
 

@@ -2,7 +2,10 @@
 
 Each trial is a fresh set of held-out films (other seeds than training, a different outline
 mix). Every predictor runs on the same films in the same process; figures are the median over
-trials, with the range in brackets when there is more than one.
+trials, with the range in brackets when there is more than one. Predictors named in
+``--timing`` (the full-width ``sdcnn-paper``, with random weights) are only timed, on a few
+films. When the SDCNN and the supervised baselines are all there, the paper's claimed gains in
+valid poses are printed beside the measured ones.
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ import argparse
 import statistics
 import warnings
 
-DEFAULT_PREDICTORS = "sdcnn,refine,random-search"
+DEFAULT_PREDICTORS = ("sdcnn,refine,sdcnn-equal,mse,mae,huber,poisson,wing,berhu,barron,"
+                      "random-search")
+SDCNNS = ("sdcnn", "sdcnn-equal")  # the self-supervised networks set against the baselines
 
 
 def _fmt(values: list[float], digits: int = 3) -> str:
@@ -37,6 +42,12 @@ class PosesBenchmark:
         parser.add_argument("--all-k", action="store_true",
                             help="also the all-k-valid rate for k = 1..6 (first predictor)")
         parser.add_argument("--threads", type=int, default=2)
+        parser.add_argument("--repeats", type=int, default=2,
+                            help="timed predict calls per predictor and trial, best kept")
+        parser.add_argument("--timing", default="",
+                            help="predictors only timed, on a few films (e.g. sdcnn-paper)")
+        parser.add_argument("--timing-films", type=int, default=4,
+                            help="films each --timing predictor is timed on (default 4)")
 
     def run(self, args: argparse.Namespace) -> int:
         from .predictors import PoseWarning
@@ -60,10 +71,15 @@ class PosesBenchmark:
 
         if args.mix not in MIXES or args.mix == "train":
             raise UsageError(f"--mix must be held-out or sim-like, got '{args.mix}'")
-        if min(args.films, args.trials, args.k, args.threads) < 1:
-            raise UsageError("--films, --trials, --k and --threads must be >= 1")
+        if min(args.films, args.trials, args.k, args.threads, args.timing_films,
+               args.repeats) < 1:
+            raise UsageError("--films, --trials, --k, --threads, --repeats and --timing-films "
+                             "must be >= 1")
         torch.set_num_threads(args.threads)
         names = [n.strip() for n in args.predictors.split(",") if n.strip()]
+        timed_only = [n.strip() for n in args.timing.split(",") if n.strip()]
+        if not names:
+            raise UsageError("--predictors names none")
         predictors = {n: make_predictor(n) for n in names}
         reference = make_predictor("random-search", n=args.reference) if args.reference else None
         from .shapes import make_films
@@ -71,6 +87,15 @@ class PosesBenchmark:
         stats: dict[str, dict[str, list[float]]] = {n: {} for n in names}
         ref_cov: list[float] = []
         all_k: dict[int, list[tuple[float, float]]] = {}
+        timing_masks = [f.mask for f in make_films(MIXES[args.mix], args.timing_films,
+                                                    HELD_OUT_SEED + args.seed)]
+        timing = {}
+        for n in timed_only:
+            pred = make_predictor(n)
+            pred.predict(timing_masks[:1], args.k)  # warm-up: first-call allocations
+            timing[n] = (time_per_film(pred, timing_masks, args.k, repeats=1),
+                         parameter_count(pred.net) if hasattr(pred, "net") else "-")
+            del pred  # the full-width paper network holds 3.7 GB
         for t in range(args.trials):
             films = make_films(MIXES[args.mix], args.films, HELD_OUT_SEED + args.seed + t)
             masks = [f.mask for f in films]
@@ -80,7 +105,7 @@ class PosesBenchmark:
                 ref_cov.append(ev.repaired.coverage)
             for n, pred in predictors.items():
                 ev = evaluate(pred, masks, args.k, pred.mm_per_px, pred.rules, regions)
-                ms = time_per_film(pred, masks, args.k, repeats=2)
+                ms = time_per_film(pred, masks, args.k, repeats=args.repeats)
                 for key, value in (
                     ("raw", ev.raw.valid_rate), ("repaired", ev.repaired.valid_rate),
                     ("all_raw", ev.raw.all_valid_rate), ("all", ev.repaired.all_valid_rate),
@@ -110,6 +135,9 @@ class PosesBenchmark:
                 _fmt(s["coverage"]), _fmt(ratio) if ratio else "-", _fmt(s["angular"], 1),
                 _fmt(s["ms"], 2), parameter_count(net) if net is not None else "-",
             ])
+        for n, (ms, params) in timing.items():
+            rows.append([f"{n} (timing only, {args.timing_films} films)", "", "", "", "", "",
+                         "", "", f"{ms:.2f}", params])
         if reference:
             rows.append([f"random-search N={args.reference} (ref)", "", "", "", "",
                          _fmt(ref_cov), "1", "", "", ""])
@@ -121,5 +149,39 @@ class PosesBenchmark:
             print(format_table(["k", "raw", "repaired"],
                                [[k, _fmt([a for a, _ in v]), _fmt([b for _, b in v])]
                                 for k, v in sorted(all_k.items())]))
+        claims = paper_claims(stats)
+        if claims:
+            print("\nthe paper's claim: gain in the median valid-pose rate of the SDCNN over a "
+                  "group of baselines\n(group rate per trial: the mean of its models; "
+                  "'best': its best model's median)")
+            print(format_table(["network", "against", "claimed", "measured raw",
+                                "vs best raw", "measured repaired"], claims))
         return 0
+
+
+def _gain(ours: list[float], theirs: list[float]) -> str:
+    base = statistics.median(theirs)
+    return f"{statistics.median(ours) / base - 1:+.1%}" if base > 0 else "-"
+
+
+def paper_claims(stats: dict[str, dict[str, list[float]]]) -> list[list[str]]:
+    """Rows comparing each SDCNN present with the paper's robust and conventional groups,
+    where every member of a group was benchmarked."""
+    from .supervised import CONVENTIONAL, PAPER_GAIN, ROBUST
+
+    rows = []
+    for ours in (n for n in SDCNNS if n in stats):
+        for group, members in (("robust", ROBUST), ("conventional", CONVENTIONAL)):
+            if not all(m in stats for m in members):
+                continue
+            gains = []
+            for key in ("raw", "repaired"):
+                per_trial = [statistics.fmean(v) for v in
+                             zip(*(stats[m][key] for m in members), strict=True)]
+                gains.append(_gain(stats[ours][key], per_trial))
+            best = max(members, key=lambda m: statistics.median(stats[m]["raw"]))
+            rows.append([ours, f"{group} ({', '.join(members)})", f"+{PAPER_GAIN[group]:.1%}",
+                         gains[0], f"{_gain(stats[ours]['raw'], stats[best]['raw'])} ({best})",
+                         gains[1]])
+    return rows
 

@@ -139,10 +139,34 @@ class PosesCommand:
 # --- labflow train --------------------------------------------------------------------------
 
 
-class SdcnnTrainer:
-    """``labflow train sdcnn``."""
+_COUNTS = {2: "two", 3: "three"}
 
-    help = "train the self-supervised SDCNN on synthetic film masks"
+
+def _ints(text: str, count: int, option: str) -> tuple[int, ...]:
+    """``count`` positive integers from a comma-separated option value."""
+    words = _COUNTS.get(count, str(count))
+    try:
+        values = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise UsageError(f"{option} must be {words} integers, got '{text}'") from None
+    if len(values) != count or min(values) < 1:
+        raise UsageError(f"{option} must be {words} positive integers, got '{text}'")
+    return values
+
+
+class ModelTrainer:
+    """``labflow train NAME``: one network, one objective, on synthetic films.
+
+    ``objective`` is ``"sdcnn"`` (self-supervised, the spatially differentiable loss) or a
+    supervised loss's name (trained on the paper's random-search labels at one k).
+    """
+
+    OPTIONS = ("images", "val_split", "epochs", "batch", "lr", "patience", "seed", "threads",
+               "widths", "k", "label_n", "input_px", "channels", "fc", "max_minutes", "out")
+
+    def __init__(self, name: str, help: str, objective: str = "sdcnn", arch: str = "sdcnn",
+                 k: int | None = None) -> None:
+        self.name, self.help, self.objective, self.arch, self.k = name, help, objective, arch, k
 
     def configure(self, parser: argparse.ArgumentParser) -> None:
         d = TrainConfig()
@@ -158,53 +182,159 @@ class SdcnnTrainer:
         parser.add_argument("--threads", type=int, default=d.threads,
                             help=f"torch threads (default {d.threads}; 1 is faster on a busy "
                                  "shared CPU)")
-        parser.add_argument("--widths", default=",".join(map(str, d.widths)),
-                            help="encoder channel widths c1,c2,c3")
+        if self.arch == "sdcnn":
+            parser.add_argument("--widths", default=",".join(map(str, d.widths)),
+                                help="encoder channel widths c1,c2,c3")
+        else:
+            parser.add_argument("--input-px", type=int, default=200,
+                                help="side the canonical view is resampled to (paper: 200)")
+            parser.add_argument("--channels", default="40,80", help="the two convs' channels")
+            parser.add_argument("--fc", default="1200,600", help="the two hidden FC layers")
+        supervised = self.objective != "sdcnn"
+        k_help = ("contacts per film, fixed (the labels' k)" if supervised or self.k else
+                  "train one k only (default: every k from 1 to 6, one network for all)")
+        parser.add_argument("--k", type=int, default=self.k, help=k_help)
+        if supervised:
+            parser.add_argument("--label-n", type=int, default=d.label_n,
+                                help=f"random pose sets per label (default {d.label_n})")
         parser.add_argument("--max-minutes", type=float, default=None,
                             help="stop after the epoch that passes this wall time")
-        parser.add_argument("--out", default="sdcnn.pt", help="weights file to write")
-
-    OPTIONS = ("images", "val_split", "epochs", "batch", "lr", "patience", "seed", "threads",
-               "widths", "max_minutes", "out")
+        parser.add_argument("--out", default=f"{self.name}.pt", help="weights file to write")
 
     def command_line(self, args: argparse.Namespace) -> str:
         """The command that reproduces this run, every option spelled out."""
-        parts = ["labflow train sdcnn"]
+        parts = [f"labflow train {self.name}"]
         for name in self.OPTIONS:
-            value = getattr(args, name)
+            value = getattr(args, name, None)
             if value is not None:
                 parts.append(f"--{name.replace('_', '-')} {value}")
         return " ".join(parts)
 
-    def run(self, args: argparse.Namespace) -> int:
-        from .train import save_result, train
-
-        try:
-            widths = tuple(int(w) for w in args.widths.split(","))
-        except ValueError:
-            raise UsageError(f"--widths must be three integers, got '{args.widths}'") from None
-        if len(widths) != 3 or min(widths) < 1:
-            raise UsageError(f"--widths must be three positive integers, got '{args.widths}'")
+    def config(self, args: argparse.Namespace) -> TrainConfig:
+        """The training configuration the options describe, checked."""
         if args.images < 10 or not 0 < args.val_split < 1:
             raise UsageError("need --images >= 10 and 0 < --val-split < 1")
         if min(args.epochs, args.batch, args.threads, args.patience) < 1:
             raise UsageError("--epochs, --batch, --threads and --patience must be >= 1")
-        config = TrainConfig(
+        if args.k is not None and not 1 <= args.k <= 6:
+            raise UsageError(f"--k must be from 1 to 6, got {args.k}")
+        if getattr(args, "label_n", 1) < 1:
+            raise UsageError("--label-n must be >= 1")
+        extra: dict[str, Any] = {}
+        if self.arch == "sdcnn":
+            extra["widths"] = _ints(args.widths, 3, "--widths")
+        else:
+            if args.input_px < 8:
+                raise UsageError(f"--input-px must be at least 8, got {args.input_px}")
+            extra["arch_options"] = {"input_px": args.input_px,
+                                     "channels": _ints(args.channels, 2, "--channels"),
+                                     "fc": _ints(args.fc, 2, "--fc")}
+        return TrainConfig(
             images=args.images, val_split=args.val_split, epochs=args.epochs, batch=args.batch,
             lr=args.lr, patience=args.patience, seed=args.seed, threads=args.threads,
-            widths=widths, max_minutes=args.max_minutes,
+            max_minutes=args.max_minutes, arch=self.arch, objective=self.objective, k=args.k,
+            label_n=getattr(args, "label_n", TrainConfig.label_n), **extra,
         )
+
+    def run(self, args: argparse.Namespace) -> int:
+        from .train import save_result, train
+
+        config = self.config(args)
         out = Path(args.out)
         result = train(config, progress=True)
         save_result(result, config, out, self.command_line(args))
-        print(f"wrote {out}: best epoch {result.best_epoch} of {len(result.history) - 1}, "
-              f"validation loss {result.best_val_loss:.4f}, raw valid-pose rate (k=3) "
-              f"{result.val_valid_rate:.3f}, {result.seconds / 60:.1f} min ({result.stopped})")
+        print(report_line(out, result))
         return 0
 
 
-# Models `labflow train` can train; the baselines register theirs here too.
-TRAINERS: dict[str, Any] = {"sdcnn": SdcnnTrainer()}
+def report_line(out: Path, result: Any) -> str:
+    return (f"wrote {out}: best epoch {result.best_epoch} of {len(result.history) - 1}, "
+            f"validation loss {result.best_val_loss:.4f}, raw valid-pose rate "
+            f"{result.val_valid_rate:.3f}, {result.seconds / 60:.1f} min ({result.stopped})")
+
+
+# The equal-budget comparison's models: the SDCNN at one k beside the seven baselines.
+COMPARISON_MODELS = ("sdcnn", "mse", "mae", "huber", "poisson", "wing", "berhu", "barron")
+COMPARISON_FILES = {"sdcnn": "sdcnn-equal.pt"}  # the rest: NAME.pt
+
+
+class ComparisonTrainer(ModelTrainer):
+    """``labflow train comparison``: the SDCNN and the seven baselines on one equal budget.
+
+    The same films (framed once), the same labels (generated once), epochs, batch, optimiser
+    and schedule for every model; only the objective differs. Each weights file records the
+    single-model command that reproduces it bit for bit (same thread count).
+    """
+
+    def __init__(self) -> None:
+        super().__init__("comparison", "train the SDCNN and the seven supervised baselines on "
+                         "one equal budget (labels included)", k=3)
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        super().configure(parser)
+        parser.add_argument("--label-n", type=int, default=TrainConfig.label_n,
+                            help="random pose sets per label (default 100)")
+        parser.add_argument("--models", default=",".join(COMPARISON_MODELS),
+                            help="which to train (default: all eight)")
+        parser.set_defaults(out=None)
+        for action in parser._actions:
+            if action.dest == "out":
+                action.help = "folder for the weights files (sdcnn-equal.pt, mse.pt, ...)"
+
+    def run(self, args: argparse.Namespace) -> int:
+        from dataclasses import replace
+
+        from .train import attach_labels, prepare_data, save_result, train
+
+        if args.out is None:
+            raise UsageError("name the folder for the weights files with --out")
+        if args.k is None:
+            raise UsageError("the comparison trains at one k: give --k")
+        models = [m.strip() for m in args.models.split(",") if m.strip()]
+        unknown = sorted(set(models) - set(COMPARISON_MODELS))
+        if unknown or not models:
+            raise UsageError(f"--models: unknown model(s) {', '.join(unknown) or '(none)'}; "
+                             f"choose from {', '.join(COMPARISON_MODELS)}")
+        import torch
+
+        base = self.config(args)
+        torch.set_num_threads(base.threads)  # the labels too: two threads crawl on a busy CPU
+        folder = Path(args.out)
+        comparison = self.command_line(args) + f" --models {','.join(models)}"
+        data = prepare_data(base)
+        if any(m != "sdcnn" for m in models):
+            attach_labels(data, base.k, base.label_n, base.seed, progress=True)
+        for model in models:
+            config = replace(base, objective=model)
+            print(f"-- {model}", flush=True)
+            result = train(config, progress=True, data=data)
+            out = folder / COMPARISON_FILES.get(model, f"{model}.pt")
+            single = ModelTrainer(model, "", objective=model, k=base.k)
+            args_one = argparse.Namespace(**{**vars(args), "out": out})
+            if model == "sdcnn":
+                del args_one.label_n  # the self-supervised run makes no labels
+            save_result(result, config, out, single.command_line(args_one),
+                        extra={"comparison_command": comparison})
+            print(report_line(out, result), flush=True)
+        return 0
+
+
+SUPERVISED_HELP = {
+    "mse": "mean squared error", "mae": "mean absolute error", "huber": "Huber",
+    "poisson": "Poisson negative log-likelihood", "wing": "Wing",
+    "berhu": "reverse Huber (berHu)", "barron": "Barron's general robust loss",
+}
+# Models `labflow train` can train. The default comes first.
+TRAINERS: dict[str, Any] = {
+    "sdcnn": ModelTrainer("sdcnn", "train the self-supervised SDCNN on synthetic film masks"),
+    "sdcnn-paper": ModelTrainer("sdcnn-paper", "train the paper's 8-layer network "
+                                "(self-supervised; use reduced widths on a CPU)",
+                                arch="sdcnn-paper", k=3),
+    **{name: ModelTrainer(name, f"supervised baseline: {text} on random-search labels",
+                          objective=name, k=3)
+       for name, text in SUPERVISED_HELP.items()},
+    "comparison": ComparisonTrainer(),
+}
 
 
 class TrainCommand:
@@ -217,5 +347,5 @@ class TrainCommand:
 
     def run(self, args: argparse.Namespace) -> int:
         if not getattr(args, "model", None):
-            raise UsageError(f"name a model to train: {', '.join(sorted(TRAINERS))}")
+            raise UsageError(f"name a model to train: {', '.join(TRAINERS)}")
         return int(TRAINERS[args.model].run(args) or 0)

@@ -98,7 +98,71 @@ class SDCNN(nn.Module):
         return torch.cat([pos, theta], -1)
 
 
-ARCHS: dict[str, Callable[..., nn.Module]] = {"sdcnn": SDCNN}
+class SpatialAttention(nn.Module):
+    """CBAM's spatial attention: a sigmoid map from the channel mean and max, 7 x 7 conv."""
+
+    def __init__(self, kernel: int = 7) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel, padding=kernel // 2, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        summary = torch.cat([x.mean(1, keepdim=True), x.amax(1, keepdim=True)], 1)
+        return x * torch.sigmoid(self.conv(summary))
+
+
+class PaperNet(nn.Module):
+    """The paper's 8-layer network (``sdcnn-paper``), layer sizes as parameters.
+
+    (1) 3x3 conv + BN, (2) CBAM spatial attention, (3) 3x3 conv + BN, (4) 2x2 max pool,
+    (5) 50 % dropout, (6) FC ``fc[0]``, (7) FC ``fc[1]``, (8) FC 3k. The paper names no channel
+    counts or padding; the defaults (unpadded convs, 40 and 80 channels, the canonical view
+    resampled to 200 x 200 px, the paper's crop) give the 0.92 billion weights of the authors'
+    code, 98 x 98 x 80 x 1200 of them in layer 6. k is fixed when it is built; outputs are
+    squashed onto the canonical grid and the yaw range, as the default network's are.
+    """
+
+    def __init__(
+        self,
+        k: int = 3,
+        input_px: int = 200,
+        channels: tuple[int, int] = (40, 80),
+        fc: tuple[int, int] = (1200, 600),
+        dropout: float = 0.5,
+        yaw_range: tuple[float, float] = (0.0, 44.0),
+    ) -> None:
+        super().__init__()
+        c1, c2 = channels
+        self.config = {"k": k, "input_px": input_px, "channels": list(channels),
+                       "fc": list(fc), "dropout": dropout, "yaw_range": list(yaw_range)}
+        self.slots = k
+        self.input_px = input_px
+        self.features = nn.Sequential(
+            nn.Conv2d(2, c1, 3, bias=False), nn.BatchNorm2d(c1), nn.ReLU(inplace=True),
+            SpatialAttention(),
+            nn.Conv2d(c1, c2, 3, bias=False), nn.BatchNorm2d(c2), nn.ReLU(inplace=True),
+            nn.MaxPool2d(2),
+            nn.Dropout(dropout),
+            nn.Flatten(),
+        )
+        side = (input_px - 4) // 2
+        self.regressor = nn.Sequential(
+            nn.Linear(c2 * side * side, fc[0]), nn.ReLU(inplace=True),
+            nn.Linear(fc[0], fc[1]), nn.ReLU(inplace=True),
+            nn.Linear(fc[1], 3 * k),
+        )
+        self.register_buffer("yaw_range", torch.tensor(yaw_range, dtype=torch.float32))
+
+    def forward(self, image: torch.Tensor, scalars: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        if image.shape[-1] != self.input_px:
+            image = nn.functional.interpolate(image, size=(self.input_px, self.input_px),
+                                              mode="bilinear", align_corners=False)
+        out = self.regressor(self.features(image)).view(-1, self.slots, 3)
+        xy = GRID * torch.sigmoid(out[..., :2]) - 0.5
+        lo, hi = self.yaw_range[0], self.yaw_range[1]
+        return torch.cat([xy, lo + (hi - lo) * torch.sigmoid(out[..., 2:])], -1)
+
+
+ARCHS: dict[str, Callable[..., nn.Module]] = {"sdcnn": SDCNN, "sdcnn-paper": PaperNet}
 
 
 def parameter_count(net: nn.Module) -> int:

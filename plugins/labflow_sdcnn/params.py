@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -24,6 +24,10 @@ class PredictorParams(BaseModel):
 
 class SdcnnParams(PredictorParams):
     weights: str | None = Field(None, description="weights file; default: the shipped one")
+
+
+class PaperParams(SdcnnParams):
+    seed: int = Field(0, description="seed of the random weights when no weights file is given")
 
 
 class RandomSearchParams(PredictorParams):
@@ -52,3 +56,8 @@ class TrainConfig:
     val_films: int = 300  # validation films scored with the core check each epoch
     max_minutes: float | None = None
     mm_per_px: float = 0.117
+    arch: str = "sdcnn"  # a key of network.ARCHS
+    arch_options: dict = field(default_factory=dict)  # its layer sizes, where not the defaults
+    objective: str = "sdcnn"  # the spatially differentiable loss, or a supervised loss's name
+    k: int | None = None  # train one k only (the paper's way); None: every k from 1 to 6
+    label_n: int = 100  # random pose sets per film for the supervised labels

@@ -18,10 +18,11 @@ from labflow.errors import UsageError
 from labflow.geometry import ContactRules, Pose
 
 from .framing import GRID, Framed, film_region, frame_mask
-from .params import MODEL_MM_PER_PX, RandomSearchParams, RefineParams, SdcnnParams
+from .params import MODEL_MM_PER_PX, PaperParams, RandomSearchParams, RefineParams, SdcnnParams
 from .repair import repair
 
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sdcnn.pt"
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "sdcnn.pt"
 MAX_K = 6  # slots of the shipped network
 
 
@@ -141,18 +142,32 @@ class SdcnnPredictor(BasePredictor):
     """The self-supervised spatially differentiable CNN (default predictor)."""
 
     name = "sdcnn"
+    batch = 256  # films per forward pass
 
     Params = SdcnnParams
 
     def __init__(self, weights: str | Path | None = None, **rules: float) -> None:
         super().__init__(**rules)
-        from .network import fuse_for_inference, load_weights
+        from .network import load_weights
 
         path = Path(weights) if weights else DEFAULT_WEIGHTS
         net, self.meta = load_weights(path)
-        self.max_k = int(getattr(net, "slots", MAX_K))
-        self.net = fuse_for_inference(net)
         self.weights_path = path
+        self._use(net)
+
+    def _use(self, net) -> None:
+        from .network import fuse_for_inference
+
+        self.max_k = int(getattr(net, "slots", MAX_K))
+        # Weights trained at one k (the paper's way, and the comparison's) serve that k only.
+        self.trained_k = (self.meta.get("config") or {}).get("k")
+        self.net = fuse_for_inference(net)
+
+    def check_k(self, k: int) -> None:
+        if self.trained_k is not None and k != self.trained_k:
+            raise UsageError(f"predictor '{self.name}' was trained for k = {self.trained_k} "
+                             f"only, not k = {k}; the default sdcnn serves k = 1..{MAX_K}")
+        super().check_k(k)
 
     def propose(self, framed: Sequence[Framed], k: int) -> np.ndarray:
         import torch
@@ -160,9 +175,10 @@ class SdcnnPredictor(BasePredictor):
         image, scalars, *_ = film_tensors(framed)
         ks = torch.full((len(framed),), k, dtype=torch.long)
         outs = []
+        b = self.batch
         with torch.inference_mode():
-            for i in range(0, len(framed), 256):
-                outs.append(self.net(image[i : i + 256], scalars[i : i + 256], ks[i : i + 256]))
+            for i in range(0, len(framed), b):
+                outs.append(self.net(image[i : i + b], scalars[i : i + b], ks[i : i + b]))
         poses = torch.cat(outs)[:, :k].double().numpy()
         # Whatever the weights produce, nothing non-finite or far off the grid goes on.
         off = (np.abs(poses[..., :2] - GRID / 2) > GRID).any(-1)
@@ -170,46 +186,104 @@ class SdcnnPredictor(BasePredictor):
         return poses
 
 
+class ComparisonPredictor(SdcnnPredictor):
+    """A network of the equal-budget comparison (``sdcnn-equal`` and the seven supervised
+    baselines): the default architecture, its weights shipped as ``weights/NAME.pt``."""
+
+    def __init__(self, name: str, weights: str | Path | None = None, **rules: float) -> None:
+        self.name = name
+        path = Path(weights) if weights else WEIGHTS_DIR / f"{name}.pt"
+        if not path.exists():
+            raise UsageError(f"predictor '{name}': weights file {path} does not exist "
+                             "(make it with labflow train comparison, docs/benchmarks.md)")
+        super().__init__(path, **rules)
+
+
+class PaperPredictor(SdcnnPredictor):
+    """The paper's 8-layer network. With no weights file: full width, seeded random weights
+    (0.92 billion of them, 3.7 GB), good for timing only; full-width weights are not shipped."""
+
+    name = "sdcnn-paper"
+    batch = 8  # its activations are large: 8 films of 80 x 196 x 196 floats is 100 MB
+
+    Params = PaperParams
+
+    def __init__(self, weights: str | Path | None = None, seed: int = 0, **rules: float) -> None:
+        if weights:
+            super().__init__(weights, **rules)
+            return
+        import torch
+
+        from .network import PaperNet
+
+        BasePredictor.__init__(self, **rules)
+        warnings.warn("sdcnn-paper: no weights given, so random full-width weights: its "
+                      "poses are only good for timing", PoseWarning, stacklevel=2)
+        torch.manual_seed(seed)
+        self.meta, self.weights_path = {"config": {"k": 3}, "untrained": True}, None
+        self._use(PaperNet(k=3))
+
+
 # --- random search --------------------------------------------------------------------------
 
 
-def random_search(
-    framed: Sequence[Framed], k: int, n: int, seed: int = 0, loss=None, chunk: int = 256
-):
-    """Best of ``n`` random pose sets per film by the loss: (films, k, 3) poses and losses.
-
-    Midpoints are drawn uniformly over the measurable area, yaw uniformly over the range. This
-    is the paper's stochastic label generator.
-    """
+def candidate_sets(prior, k: int, n: int, seed: int, index: int,
+                   yaw_range: tuple[float, float]):
+    """The ``n`` random pose sets random search draws for film ``index`` (canonical px and
+    degrees, (n, k, 3)): midpoints uniform over the measurable area of ``prior`` (L, L), yaw
+    uniform over the range. Film ``index`` has its own seeded generator, so a set searched in
+    pieces draws what it would in one go."""
     import torch
 
     from .framing import LOSS_GRID
+
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + index)
+    ys, xs = torch.nonzero(prior > 0.5, as_tuple=True)
+    if len(xs) == 0:
+        ys, xs = torch.nonzero(prior >= prior.max(), as_tuple=True)
+    cell = GRID / LOSS_GRID
+    lo, hi = yaw_range
+    cells = torch.randint(len(xs), (n, k), generator=gen)
+    jitter = torch.rand(n, k, 2, generator=gen)
+    return torch.stack(
+        [(xs[cells] + jitter[..., 0]) * cell - 0.5, (ys[cells] + jitter[..., 1]) * cell - 0.5,
+         lo + (hi - lo) * torch.rand(n, k, generator=gen)], -1)
+
+
+def score_sets(loss, sets, prior, probe: float, sep: float, chunk: int = 256):
+    """The loss of each of ``sets`` (n, k, 3) on one film (its prior (L, L)): (n,)."""
+    import torch
+
+    scores = []
+    with torch.no_grad():
+        for j in range(0, len(sets), chunk):
+            part = sets[j : j + chunk]
+            m = len(part)
+            scores.append(loss(part, prior.expand(m, -1, -1), probe.expand(m),
+                               sep.expand(m)).total)
+    return torch.cat(scores)
+
+
+def random_search(
+    framed: Sequence[Framed], k: int, n: int, seed: int = 0, loss=None, chunk: int = 256,
+    start: int = 0,
+):
+    """Best of ``n`` random pose sets per film by the loss: (films, k, 3) poses and losses.
+
+    The sets are :func:`candidate_sets` (films numbered from ``start``); the paper's
+    stochastic label generator scores them so.
+    """
+    import torch
+
     from .loss import PoseLoss
 
     loss = loss or PoseLoss()
-    lo, hi = loss.yaw_range
     _, _, prior, probe, sep = film_tensors(framed)
     best = np.zeros((len(framed), k, 3))
     best_loss = np.zeros(len(framed))
-    cell = GRID / LOSS_GRID
     for i in range(len(framed)):
-        gen = torch.Generator().manual_seed(seed * 1_000_003 + i)
-        ys, xs = torch.nonzero(prior[i] > 0.5, as_tuple=True)
-        if len(xs) == 0:
-            ys, xs = torch.nonzero(prior[i] >= prior[i].max(), as_tuple=True)
-        cells = torch.randint(len(xs), (n, k), generator=gen)
-        jitter = torch.rand(n, k, 2, generator=gen)
-        sets = torch.stack(
-            [(xs[cells] + jitter[..., 0]) * cell - 0.5, (ys[cells] + jitter[..., 1]) * cell - 0.5,
-             lo + (hi - lo) * torch.rand(n, k, generator=gen)], -1)
-        scores = []
-        with torch.no_grad():
-            for j in range(0, n, chunk):
-                part = sets[j : j + chunk]
-                m = len(part)
-                scores.append(loss(part, prior[i].expand(m, -1, -1), probe[i].expand(m),
-                                   sep[i].expand(m)).total)
-        scores = torch.cat(scores)
+        sets = candidate_sets(prior[i], k, n, seed, start + i, loss.yaw_range)
+        scores = score_sets(loss, sets, prior[i], probe[i], sep[i], chunk)
         j = int(torch.argmin(scores))
         best[i], best_loss[i] = sets[j].double().numpy(), float(scores[j])
     return best, best_loss

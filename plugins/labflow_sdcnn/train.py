@@ -1,9 +1,11 @@
-"""Self-supervised training of the SDCNN on synthetic film masks (``labflow train sdcnn``).
+"""Training on synthetic film masks: the self-supervised SDCNN and the supervised baselines.
 
-No labels: the loss of :mod:`.loss` scores the network's poses on each film's precomputed
-prior, and its gradient flows back through the soft-pixel rendering into the weights. Each
-sample draws its own k (1 to 6), so one network serves every k. Seeded and deterministic: the
-same seed and thread count give the same weights.
+Self-supervised (``labflow train sdcnn``): no labels; the loss of :mod:`.loss` scores the
+network's poses on each film's precomputed prior, and its gradient flows back through the
+soft-pixel rendering into the weights. Each sample draws its own k (1 to 6), so one network
+serves every k. Supervised (``labflow train mse`` and the other baselines): the same loop and
+optimiser against the paper's random-search labels (:mod:`.supervised`), at one k. Seeded and
+deterministic: the same seed and thread count give the same weights.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ class FilmData:
     sep: Any  # (N,)
     frames: list = field(default_factory=list)  # Framed, kept for mapping back
     masks: list = field(default_factory=list)
+    labels: Any = None  # (N, k, 3) supervised targets, canonical px and degrees
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
@@ -65,9 +68,47 @@ def build_data(masks: Sequence[np.ndarray], mm_per_px: float, rules: ContactRule
     )
 
 
-def _subset(data: FilmData, idx) -> FilmData:
-    return FilmData(data.image[idx], data.prior[idx], data.scalars[idx], data.probe[idx],
-                    data.sep[idx])
+@dataclass
+class Dataset:
+    """A training run's films, framed once: shared by every model of a comparison."""
+
+    train: FilmData
+    val: FilmData
+    val_regions: list
+
+
+def prepare_data(config: TrainConfig, mix: FilmMix = TRAIN_MIX) -> Dataset:
+    """``config.images`` films of ``mix`` (seed ``config.seed``), the last share for validation."""
+    from .framing import film_region
+
+    rules = ContactRules()
+    masks = [f.mask for f in make_films(mix, config.images, config.seed)]
+    n_val = max(1, int(round(config.images * config.val_split)))
+    val = build_data(masks[-n_val:], config.mm_per_px, rules, keep_masks=True)
+    # The training masks are kept too: the supervised labels are checked on them.
+    return Dataset(build_data(masks[:-n_val], config.mm_per_px, rules, keep_masks=True), val,
+                   [film_region(m) for m in val.masks[: config.val_films]])
+
+
+def attach_labels(data: Dataset, k: int, n: int, seed: int, labels=None,
+                  progress: bool = False):
+    """Give both splits the paper's random-search labels (computed unless ``labels``, the
+    training films' then the validation films', is given); returns all labels."""
+    import torch
+
+    from .supervised import make_labels
+
+    if labels is None:
+        from .framing import film_region
+
+        frames = data.train.frames + data.val.frames
+        masks = data.train.masks + data.val.masks
+        labels = make_labels(frames, [film_region(m) for m in masks], k, n, seed,
+                             progress=progress)
+    if tuple(labels.shape) != (len(data.train) + len(data.val), k, 3):
+        raise ValueError(f"labels of shape {tuple(labels.shape)} do not fit these films")
+    data.train.labels, data.val.labels = labels[: len(data.train)], labels[len(data.train) :]
+    return torch.as_tensor(labels)
 
 
 @dataclass
@@ -82,20 +123,54 @@ class TrainResult:
 
 
 def batch_loss(net, loss_fn, data: FilmData, idx, k, flip=None):
-    """Mean loss of the network on films ``idx`` with per-film ``k``; optional 180 deg turn."""
-    import torch
-
-    image = data.image[idx].float()
-    prior = data.prior[idx].float()
-    if flip is not None:
-        # A half turn keeps every segment angle, so it is a free, exact augmentation.
-        image = torch.where(flip[:, None, None, None], image.flip(-1, -2), image)
-        prior = torch.where(flip[:, None, None], prior.flip(-1, -2), prior)
+    """Terms of the spatially differentiable loss on films ``idx`` with per-film ``k``;
+    optional 180 deg turn."""
     from .loss import slot_mask
 
+    image, prior = _turned(data.image[idx].float(), flip), _turned(data.prior[idx].float(), flip)
     poses = net(image, data.scalars[idx], k)
     slots = slot_mask(k, poses.shape[1])
     return loss_fn(poses, prior, data.probe[idx], data.sep[idx], slots)
+
+
+def _turned(x, flip):
+    """Images (B, ..., H, W) turned by 180 degrees where ``flip``: a half turn keeps every
+    segment angle, so it is a free, exact augmentation."""
+    import torch
+
+    if flip is None:
+        return x
+    shape = (-1,) + (1,) * (x.ndim - 1)
+    return torch.where(flip.view(shape), x.flip(-1, -2), x)
+
+
+class Objective:
+    """What a model is trained to minimise, per film: the spatially differentiable loss
+    (``"sdcnn"``) or a supervised loss against the films' labels (a key of ``LOSSES``)."""
+
+    def __init__(self, name: str) -> None:
+        from .loss import PoseLoss
+        from .supervised import LOSSES
+
+        if name != "sdcnn" and name not in LOSSES:
+            raise ValueError(f"unknown training objective '{name}'")
+        self.name = name
+        self.supervised = name != "sdcnn"
+        self.pose_loss = PoseLoss()
+
+    def __call__(self, net, data: FilmData, idx, k, flip=None):
+        if not self.supervised:
+            return batch_loss(net, self.pose_loss, data, idx, k, flip).total
+        import torch
+
+        from .framing import GRID
+        from .supervised import flip_half_turn, supervised_loss
+
+        target = data.labels[idx]
+        if flip is not None:
+            target = torch.where(flip[:, None, None], flip_half_turn(target, GRID), target)
+        pred = net(_turned(data.image[idx].float(), flip), data.scalars[idx], k)
+        return supervised_loss(self.name, pred[:, : target.shape[1]], target)
 
 
 def valid_rate(
@@ -119,36 +194,52 @@ def valid_rate(
     return total / (k * max(n, 1))
 
 
+def build_net(config: TrainConfig):
+    """A fresh, seeded network of ``config.arch``."""
+    import torch
+
+    from .network import ARCHS, SDCNN
+
+    torch.manual_seed(config.seed)
+    if config.arch == "sdcnn":
+        return SDCNN(widths=config.widths, hidden=config.hidden, slots=len(K_WEIGHTS))
+    if config.arch not in ARCHS:
+        raise ValueError(f"unknown architecture '{config.arch}'")
+    return ARCHS[config.arch](k=config.k or VAL_K, **config.arch_options)
+
+
 def train(
     config: TrainConfig,
     mix: FilmMix = TRAIN_MIX,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     progress: bool = False,
+    data: Dataset | None = None,
 ) -> TrainResult:
-    """Train an SDCNN from scratch on ``config.images`` synthetic films of ``mix``."""
+    """Train a network from scratch on ``config.images`` synthetic films of ``mix`` (or on
+    ``data``, prepared from them), to minimise ``config.objective``."""
     import torch
 
-    from .framing import film_region
-    from .loss import PoseLoss
-    from .network import SDCNN
-
     torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
     t_start = time.monotonic()
     rules = ContactRules()
-    films = make_films(mix, config.images, config.seed)
-    n_val = max(1, int(round(config.images * config.val_split)))
-    masks = [f.mask for f in films]
-    train_data = build_data(masks[:-n_val], config.mm_per_px, rules)
-    val_data = build_data(masks[-n_val:], config.mm_per_px, rules, keep_masks=True)
-    val_regions = [film_region(m) for m in val_data.masks[: config.val_films]]
+    data = data or prepare_data(config, mix)
+    objective = Objective(config.objective)
+    if objective.supervised and data.train.labels is None:
+        attach_labels(data, config.k or VAL_K, config.label_n, config.seed, progress=progress)
+    train_data, val_data, val_regions = data.train, data.val, data.val_regions
+    fixed_k = config.k or (VAL_K if objective.supervised else None)
+    val_k_used = fixed_k or VAL_K
 
     gen = torch.Generator().manual_seed(config.seed)
     k_probs = torch.tensor(K_WEIGHTS)
-    val_k = 1 + torch.multinomial(k_probs, len(val_data), replacement=True, generator=gen)
 
-    net = SDCNN(widths=config.widths, hidden=config.hidden, slots=len(K_WEIGHTS))
-    loss_fn = PoseLoss()
+    def draw_k(n: int):
+        if fixed_k:
+            return torch.full((n,), fixed_k, dtype=torch.long)
+        return 1 + torch.multinomial(k_probs, n, replacement=True, generator=gen)
+
+    val_k = draw_k(len(val_data))
+    net = build_net(config)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, len(train_data) // config.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(
@@ -158,10 +249,10 @@ def train(
     def validate() -> tuple[float, float]:
         net.eval()
         with torch.no_grad():
-            terms = [batch_loss(net, loss_fn, val_data, idx, val_k[idx])
-                     for idx in torch.arange(len(val_data)).split(256)]
-        loss = float(torch.cat([t.total for t in terms]).mean())
-        return loss, valid_rate(net, val_data, val_regions, VAL_K, rules, config.mm_per_px)
+            per_film = [objective(net, val_data, idx, val_k[idx])
+                        for idx in torch.arange(len(val_data)).split(256)]
+        loss = float(torch.cat(per_film).mean())
+        return loss, valid_rate(net, val_data, val_regions, val_k_used, rules, config.mm_per_px)
 
     val_loss, rate = validate()  # the untrained network, for reference
     history: list[dict[str, Any]] = [{"epoch": 0, "loss": None, "val_loss": val_loss,
@@ -172,13 +263,12 @@ def train(
     for epoch in range(config.epochs):
         net.train()
         order = torch.randperm(len(train_data), generator=gen)
-        ks = 1 + torch.multinomial(k_probs, len(train_data), replacement=True, generator=gen)
+        ks = draw_k(len(train_data))
         flips = torch.rand(len(train_data), generator=gen) < 0.5
         running = 0.0
         for step in range(steps_per_epoch):
             idx = order[step * config.batch : (step + 1) * config.batch]
-            terms = batch_loss(net, loss_fn, train_data, idx, ks[idx], flips[idx])
-            loss = terms.total.mean()
+            loss = objective(net, train_data, idx, ks[idx], flips[idx]).mean()
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -251,6 +341,7 @@ def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[s
         "command": command,
         "config": asdict(config),
         "mix": TRAIN_MIX.name,
+    "objective": config.objective,
         "best_epoch": result.best_epoch,
         "epochs_run": len(result.history) - 1,
         "best_val_loss": result.best_val_loss,
@@ -263,7 +354,9 @@ def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[s
     }
 
 
-def save_result(result: TrainResult, config: TrainConfig, out: Path, command: str) -> None:
+def save_result(result: TrainResult, config: TrainConfig, out: Path, command: str,
+                extra: dict[str, Any] | None = None) -> None:
     from .network import save_weights
 
-    save_weights(result.net, out, "sdcnn", train_meta(config, result, command))
+    meta = {**train_meta(config, result, command), **(extra or {})}
+    save_weights(result.net, out, config.arch, meta)

@@ -170,10 +170,13 @@ def sample_bilinear(
     px = frame.to_px(pts)
     h, w = raster.shape
     x, y = px[..., 0], px[..., 1]
-    x0 = np.clip(np.floor(x).astype(np.intp), 0, w - 2)
-    y0 = np.clip(np.floor(y).astype(np.intp), 0, h - 2)
-    fx, fy = np.clip(x - x0, 0.0, 1.0), np.clip(y - y0, 0.0, 1.0)
-    flat = raster.ravel()
+    # minimum/maximum rather than np.clip: this runs for every contact check, and np.clip's
+    # Python-level overhead was a third of its cost on short segments.
+    x0 = np.minimum(np.maximum(np.floor(x).astype(np.intp), 0), w - 2)
+    y0 = np.minimum(np.maximum(np.floor(y).astype(np.intp), 0), h - 2)
+    fx = np.minimum(np.maximum(x - x0, 0.0), 1.0)
+    fy = np.minimum(np.maximum(y - y0, 0.0), 1.0)
+    flat = raster.ravel()  # a view for the contiguous rasters regions keep
     i = y0 * w + x0
     top = flat[i] + fx * (flat[i + 1] - flat[i])
     bottom = flat[i + w] + fx * (flat[i + w + 1] - flat[i + w])
@@ -218,7 +221,7 @@ class MaskRegion:
         outside = exact_edt(1 - padded) if m.any() else np.full(padded.shape, 1e9)
         sdf = exact_edt(padded) - outside
         sdf += np.where(padded != 0, -0.5, 0.5)
-        self._sdf = sdf[1:-1, 1:-1]
+        self._sdf = np.ascontiguousarray(sdf[1:-1, 1:-1])  # sampled flat: keep it contiguous
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
         """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""

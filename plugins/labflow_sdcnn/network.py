@@ -170,7 +170,8 @@ def parameter_count(net: nn.Module) -> int:
 
 
 def fuse_for_inference(net: nn.Module) -> nn.Module:
-    """Fold every batch norm into the convolution before it (eval mode only)."""
+    """Fold every batch norm into the convolution before it (eval mode only), and keep the
+    weights channels-last, which oneDNN's CPU convolutions run about a quarter faster."""
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     net.eval()
@@ -181,7 +182,7 @@ def fuse_for_inference(net: nn.Module) -> nn.Module:
                 if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
                     module[i] = fuse_conv_bn_eval(conv, bn)
                     module[i + 1] = nn.Identity()
-    return net
+    return net.to(memory_format=torch.channels_last)
 
 
 def save_weights(net: nn.Module, path: str | Path, arch: str, meta: dict[str, Any]) -> None:

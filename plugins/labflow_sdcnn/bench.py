@@ -14,6 +14,8 @@ import argparse
 import statistics
 import warnings
 
+import numpy as np
+
 DEFAULT_PREDICTORS = ("sdcnn,refine,sdcnn-equal,mse,mae,huber,poisson,wing,berhu,barron,"
                       "random-search")
 SDCNNS = ("sdcnn", "sdcnn-equal")  # the self-supervised networks set against the baselines
@@ -26,6 +28,29 @@ def _fmt(values: list[float], digits: int = 3) -> str:
     return f"{med:.{digits}f} [{min(values):.{digits}f}-{max(values):.{digits}f}]"
 
 
+SIM_SLIDE = "sim-slide"  # --mix: each trial is one slide from the simulator's film model
+
+
+def sim_slide_masks(seed: int, mm_per_px: float = 0.117, size: int = 200) -> list[np.ndarray]:
+    """The films of one simulated slide (``labflow_sim``, seed ``seed``), each as a binary
+    ``size`` x ``size`` crop at ``mm_per_px`` centred on the film, as the segmenter makes."""
+    import cv2
+
+    from labflow_sim.slide import Slide, SlideConfig
+
+    fine = 4  # rasterised 4x finer and averaged: a pixel is in when half of it is
+    masks = []
+    for film in Slide.generate(SlideConfig(seed=seed)).films:
+        px = (np.asarray(film.outline.vertices) - film.center) / mm_per_px + size / 2
+        canvas = np.zeros((size * fine, size * fine), np.float32)
+        fine_px = px * fine - 0.5  # OpenCV's integer coordinates are pixel centres
+        cv2.fillPoly(canvas, [np.round(fine_px * 16).astype(np.int32)], 1.0, cv2.LINE_8,
+                     shift=4)
+        cover = cv2.resize(canvas, (size, size), interpolation=cv2.INTER_AREA)
+        masks.append(cover >= 0.5)
+    return masks
+
+
 class PosesBenchmark:
     help = "pose predictors on held-out synthetic films: validity, coverage, speed"
 
@@ -35,7 +60,9 @@ class PosesBenchmark:
         parser.add_argument("--k", type=int, default=3)
         parser.add_argument("--films", type=int, default=100, help="films per trial")
         parser.add_argument("--trials", type=int, default=1)
-        parser.add_argument("--mix", default="held-out", help="held-out or sim-like")
+        parser.add_argument("--mix", default="held-out",
+                            help="held-out, sim-like, or sim-slide (each trial one slide of the "
+                            "simulator's film model; --films then caps the slide's 35)")
         parser.add_argument("--seed", type=int, default=0, help="first trial's seed offset")
         parser.add_argument("--reference", type=int, default=1000,
                             help="random-search N whose coverage is the reference (0: none)")
@@ -69,8 +96,8 @@ class PosesBenchmark:
         from .network import parameter_count
         from .shapes import HELD_OUT_SEED, MIXES
 
-        if args.mix not in MIXES or args.mix == "train":
-            raise UsageError(f"--mix must be held-out or sim-like, got '{args.mix}'")
+        if args.mix != SIM_SLIDE and (args.mix not in MIXES or args.mix == "train"):
+            raise UsageError(f"--mix must be held-out, sim-like or {SIM_SLIDE}, got '{args.mix}'")
         if min(args.films, args.trials, args.k, args.threads, args.timing_films,
                args.repeats) < 1:
             raise UsageError("--films, --trials, --k, --threads, --repeats and --timing-films "
@@ -87,8 +114,12 @@ class PosesBenchmark:
         stats: dict[str, dict[str, list[float]]] = {n: {} for n in names}
         ref_cov: list[float] = []
         all_k: dict[int, list[tuple[float, float]]] = {}
-        timing_masks = [f.mask for f in make_films(MIXES[args.mix], args.timing_films,
-                                                    HELD_OUT_SEED + args.seed)]
+        def trial_masks(seed: int, n: int) -> list[np.ndarray]:
+            if args.mix == SIM_SLIDE:
+                return sim_slide_masks(seed)[:n]
+            return [f.mask for f in make_films(MIXES[args.mix], n, seed)]
+
+        timing_masks = trial_masks(HELD_OUT_SEED + args.seed, args.timing_films)
         timing = {}
         for n in timed_only:
             pred = make_predictor(n)
@@ -97,8 +128,7 @@ class PosesBenchmark:
                          parameter_count(pred.net) if hasattr(pred, "net") else "-")
             del pred  # the full-width paper network holds 3.7 GB
         for t in range(args.trials):
-            films = make_films(MIXES[args.mix], args.films, HELD_OUT_SEED + args.seed + t)
-            masks = [f.mask for f in films]
+            masks = trial_masks(HELD_OUT_SEED + args.seed + t, args.films)
             regions = [MaskRegion(m) for m in masks]
             if reference:
                 ev = evaluate(reference, masks, args.k, 0.117, reference.rules, regions)

@@ -62,6 +62,14 @@ class Framed:
 def largest_component(mask: np.ndarray) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
     """The biggest 8-connected blob of a binary mask, the number of blobs and its bbox."""
     m = (np.asarray(mask) != 0).astype(np.uint8)
+    # Most films are one blob: counting components by their outer contours (8-connected, as
+    # below; an island inside a hole still counts) settles that several times faster than
+    # labelling every pixel.
+    contours, tree = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    outer = [c for c, node in zip(contours, tree[0], strict=True) if node[3] < 0] if contours \
+        else []
+    if len(outer) == 1:
+        return m.astype(bool), 1, tuple(int(v) for v in cv2.boundingRect(outer[0]))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
         return m.astype(bool), 0, (0, 0, 0, 0)
@@ -109,17 +117,20 @@ def frame_mask(
     # An integer-aligned square around the largest blob's box, from a zero-padded cut.
     sx = x0 + (w - side) // 2
     sy = y0 + (h - side) // 2
-    padded = np.pad(cut, side)
-    square = padded[sy - oy + side : sy - oy + 2 * side, sx - ox + side : sx - ox + 2 * side]
+    square = np.zeros((side, side), cut.dtype)  # the cut's pixels inside it, zeros beyond
+    r0, c0 = sy - oy, sx - ox
+    rs, cs = slice(max(r0, 0), min(r0 + side, cut.shape[0])), slice(max(c0, 0),
+                                                                   min(c0 + side, cut.shape[1]))
+    square[rs.start - r0 : rs.stop - r0, cs.start - c0 : cs.stop - c0] = cut[rs, cs]
     scale = GRID / side
     interp = cv2.INTER_AREA if side > GRID else cv2.INTER_LINEAR
     occupancy = cv2.resize(square.astype(np.float32), (GRID, GRID), interpolation=interp)
     # The signed distance is the core region's own field, read at the canonical pixel centres
     # (its exact transform is reproducible; OpenCV's differs by ~1e-6 px from run to run).
     centres = (np.arange(GRID) + 0.5) / scale - 0.5
-    grid = np.stack(np.meshgrid(sx + centres, sy + centres), -1)
     reach = 0.5 * rules.probe_length + rules.edge_clearance
-    sdf_mm = np.maximum(region.signed_distance(grid), -reach / mm_per_px) * mm_per_px
+    sdf_mm = np.maximum(region.signed_distance_grid(sx + centres, sy + centres),
+                        -reach / mm_per_px) * mm_per_px
 
     probe_px = rules.probe_length / mm_per_px * scale
     clear_px = rules.edge_clearance / mm_per_px * scale

@@ -151,3 +151,12 @@ def test_exact_distance_transform_equals_scipy_and_repeats():
 def test_empty_mask_region_is_outside_everywhere():
     region = MaskRegion(np.zeros((10, 10), bool))
     assert (region.signed_distance(np.array([[5.0, 5.0], [0.0, 0.0]])) < -100).all()
+
+
+def test_grid_read_equals_the_point_read_everywhere():
+    yy, xx = np.mgrid[:40, :50]
+    region = MaskRegion((xx - 25) ** 2 + (yy - 20) ** 2 < 15**2, PixelFrame((3.0, -2.0), 0.25))
+    xs = np.linspace(1.0, 18.0, 37)  # runs past both edges of the raster
+    ys = np.linspace(-3.5, 9.0, 29)
+    grid = np.stack(np.meshgrid(xs, ys), -1)
+    assert np.array_equal(region.signed_distance_grid(xs, ys), region.signed_distance(grid))

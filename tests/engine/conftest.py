@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from labflow import clock as clocks
+from labflow import hookimpl
 from labflow import recipe as recipes
 from labflow.engine import Engine, Outcome, compile_recipe
 from labflow.plugins import Registry, make_manager
@@ -73,3 +74,21 @@ def run_recipe(tmp_path: Path) -> Callable[..., tuple[Outcome, Engine]]:
         return outcome, engine
 
     return run
+
+
+class _StopAfter:
+    """A plugin that stops the run (as a second Ctrl-C would) once ``n`` are recorded."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.engine = n, None
+
+    @hookimpl
+    def labflow_measurement_stored(self, run, measurement):
+        if self.engine.recorded == self.n:
+            self.engine.stop_now()
+
+
+@pytest.fixture
+def stop_after() -> type:
+    """The stopper plugin class: ``stop_after(n)``; set its ``engine`` in the run's setup."""
+    return _StopAfter

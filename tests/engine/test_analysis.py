@@ -95,19 +95,12 @@ def test_each_film_is_analysed_once_complete_then_the_slide(run_recipe, small_de
     assert len(slide["films"]) == 6
 
 
-class StopAfter:
-    def __init__(self, n):
-        self.n, self.engine = n, None
 
-    @hookimpl
-    def labflow_measurement_stored(self, run, measurement):
-        if self.engine.recorded == self.n:
-            self.engine.stop_now()
-
-
-def test_a_resumed_run_analyses_films_measured_across_sessions(run_recipe, small_demo, tmp_path):
+def test_a_resumed_run_analyses_films_measured_across_sessions(
+    run_recipe, small_demo, tmp_path, stop_after
+):
     text = small_demo(sinks="{plugin: recorder}") + ANALYSIS
-    stopper = StopAfter(6)  # film 2 of 6 is half measured when the run stops
+    stopper = stop_after(6)  # film 2 of 6 is half measured when the run stops
     outcome, _ = run_recipe(text, extra=[Plugin(), stopper], run_dir=tmp_path / "run",
                             setup=lambda e: setattr(stopper, "engine", e))
     assert outcome.state is State.STOPPED

@@ -240,19 +240,10 @@ def test_pause_makes_safe_then_resumes(run_recipe, small_demo):
     assert plugin.reasons == ["pause", "finished"]
 
 
-class StopAfter:
-    def __init__(self, n):
-        self.n, self.engine = n, None
 
-    @hookimpl
-    def labflow_measurement_stored(self, run, measurement):
-        if self.engine.recorded == self.n:
-            self.engine.stop_now()
-
-
-def test_a_stopped_run_resumes_without_duplicates(run_recipe, small_demo, tmp_path):
+def test_a_stopped_run_resumes_without_duplicates(run_recipe, small_demo, tmp_path, stop_after):
     run_dir = tmp_path / "run"
-    stopper = StopAfter(7)
+    stopper = stop_after(7)
     outcome, _ = run_recipe(
         small_demo(),
         extra=[stopper],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -27,3 +28,40 @@ def _fresh_registry(monkeypatch: pytest.MonkeyPatch):
     plugins.reset_registry()
     yield
     plugins.reset_registry()
+
+
+def _small_slide_recipe(recipe: str, tmp: Path, replace: dict[str, str] | None = None) -> Path:
+    """``recipes/<recipe>`` on a 2 x 4 slide (8 films) with its truth kept in ``tmp/truth``,
+    plus any further ``{old: new}`` text replacements; written to ``tmp`` and returned."""
+    text = (ROOT / "recipes" / recipe).read_text()
+    lab = f'seed: 0, truth_maps: false, truth_dir: "{tmp / "truth"}", slide: {{rows: 2, cols: 4}},'
+    edits = {
+        "seed: 0, truth_maps: false,": lab,
+        "seed: 0, truth_maps: false}": lab.rstrip(",") + "}",
+        "grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}":
+            "grid: {rows: 2, cols: 4, pitch_mm: 10, origin_mm: [45, 40]}",
+        **(replace or {}),
+    }
+    for old, new in edits.items():
+        text = text.replace(old, new, 1)
+    assert text.count("rows: 2, cols: 4") == 2, f"{recipe}: the small-slide edit did not apply"
+    path = tmp / f"small-{recipe}"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="session")
+def small_slide_recipe():
+    """Make a recipe's 8-film variant: ``small_slide_recipe(name, tmp_dir, {old: new})``."""
+    return _small_slide_recipe
+
+
+def _run_labflow(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "labflow", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def run_labflow():
+    """Run the ``labflow`` command in a subprocess: ``run_labflow("run", recipe, ...)``."""
+    return _run_labflow

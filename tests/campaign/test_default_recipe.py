@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,31 +12,12 @@ from labflow.geometry import Pose
 from labflow.store import Store
 from labflow_sim.truth import load_slide
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def small_variant(tmp_path: Path) -> Path:
-    """The default recipe on a 2 x 4 slide (8 films), truth kept in the run's tmp dir."""
-    text = (ROOT / "recipes" / "photoconductivity.yaml").read_text()
-    lab = f'params: {{seed: 0, truth_maps: false, truth_dir: "{tmp_path / "truth"}", '
-    lab += "slide: {rows: 2, cols: 4}}"
-    small = text.replace("params: {seed: 0, truth_maps: false}", lab)
-    small = small.replace("grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}",
-                          "grid: {rows: 2, cols: 4, pitch_mm: 10, origin_mm: [45, 40]}")
-    assert small.count("rows: 2") == 2
-    path = tmp_path / "photoconductivity-small.yaml"
-    path.write_text(small)
-    return path
-
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tmp_path_factory, small_slide_recipe, run_labflow):
     tmp = tmp_path_factory.mktemp("campaign")
-    recipe = small_variant(tmp)
-    proc = subprocess.run(
-        [sys.executable, "-m", "labflow", "run", str(recipe), "--out", str(tmp / "run")],
-        capture_output=True, text=True, timeout=300,
-    )
+    proc = run_labflow("run", small_slide_recipe("photoconductivity.yaml", tmp), "--out",
+                       tmp / "run")
     assert proc.returncode == 0, proc.stderr
     (tmp / "stdout.txt").write_text(proc.stdout)
     return tmp

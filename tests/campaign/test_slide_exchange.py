@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,30 +11,13 @@ from labflow.geometry import Pose
 from labflow.store import Store
 from labflow_sim.truth import load_slide
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def two_slides(tmp_path: Path) -> Path:
-    text = (ROOT / "recipes" / "photoconductivity-campaign.yaml").read_text()
-    lab = f'seed: 0, truth_maps: false, truth_dir: "{tmp_path / "truth"}", '
-    lab += "slide: {rows: 2, cols: 4},"
-    small = text.replace("seed: 0, truth_maps: false,", lab, 1)
-    small = small.replace("grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}",
-                          "grid: {rows: 2, cols: 4, pitch_mm: 10, origin_mm: [45, 40]}")
-    small = small.replace("params: {count: 29}", "params: {count: 2}")
-    assert small.count("rows: 2") == 2 and "count: 2}" in small
-    path = tmp_path / "campaign-small.yaml"
-    path.write_text(small)
-    return path
-
 
 @pytest.fixture(scope="module")
-def campaign(tmp_path_factory):
+def campaign(tmp_path_factory, small_slide_recipe, run_labflow):
     tmp = tmp_path_factory.mktemp("exchange")
-    proc = subprocess.run(
-        [sys.executable, "-m", "labflow", "run", str(two_slides(tmp)), "--out", str(tmp / "run")],
-        capture_output=True, text=True, timeout=300,
-    )
+    two_slides = small_slide_recipe("photoconductivity-campaign.yaml", tmp,
+                                    {"params: {count: 29}": "params: {count: 2}"})
+    proc = run_labflow("run", two_slides, "--out", tmp / "run")
     assert proc.returncode == 0, proc.stderr
     store = Store(tmp / "run")
     rows = list(store.measurements())

@@ -157,7 +157,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cap_malloc_arenas() -> None:
+    """Two glibc heap arenas at most. glibc gives each allocating thread an arena of its own;
+    over a day-long campaign the worker threads (vision, analysis, instruments) then fragment
+    native memory and the peak RSS creeps up slide by slide (docs/benchmarks.md)."""
+    if sys.platform.startswith("linux") and "MALLOC_ARENA_MAX" not in os.environ:
+        import contextlib
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").mallopt(-8, 2)  # -8: M_ARENA_MAX
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    _cap_malloc_arenas()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

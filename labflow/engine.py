@@ -716,6 +716,19 @@ class Engine:
             "simulated": self.clock.simulated,
             "time_scale": self.clock.time_scale,
         }
+        # Why each pose that was not simply measured is not: a tally by reason, with the
+        # numbers in a reason (distances, heights) blanked so that like reasons count together.
+        reasons: dict[str, int] = {}
+        rows = self.store.db.execute(
+            "SELECT status, COALESCE(reason, ''), COUNT(*) FROM measurements "
+            "WHERE status != 'measured' GROUP BY status, reason"
+        )
+        for status, reason, n in rows:
+            text = re.sub(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", "#", reason)
+            text = text or "no reason given"
+            key = text if text.startswith(status) else f"{status}: {text}"
+            reasons[key] = reasons.get(key, 0) + int(n)
+        summary["reasons"] = dict(sorted(reasons.items()))
         if error:
             summary["error"] = error
         if self.hub.detached:

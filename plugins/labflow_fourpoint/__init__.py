@@ -3,7 +3,9 @@
 * end effector ``fourpoint`` (:class:`labflow_fourpoint.effector.FourPointProbe`);
 * segmenter ``sim-truth`` (simulation only: film outlines from the simulated slide);
 * stage ``hand-poses`` (a plan of hand-placed poses, for smoke recipes and bring-up);
-* benchmark ``measure`` (time per contact, point-by-point against buffered sweeps).
+* benchmark ``measure`` (time per contact, point-by-point against buffered sweeps);
+* benchmark ``campaign`` (the paper's procedure against labflow's under the timing model, the
+  campaign recipe's wall time and memory).
 
 See docs/instruments.md.
 """
@@ -39,5 +41,6 @@ def labflow_register_stages() -> dict[str, Any]:
 @hookimpl
 def labflow_register_benchmarks() -> dict[str, Any]:
     from labflow_fourpoint.bench import MeasureBench
+    from labflow_fourpoint.campaign_bench import CampaignBench
 
-    return {"measure": MeasureBench()}
+    return {"measure": MeasureBench(), "campaign": CampaignBench()}

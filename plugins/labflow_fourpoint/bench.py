@@ -38,6 +38,7 @@ pipeline:
 PHASES = [
     ("move", "move"),
     ("touchdown (with contact check)", "touchdown"),
+    ("contact settle", "contact_settle"),
     ("LED decay left to wait", "dark_wait"),
     ("dark sweep", "dark_sweep"),
     ("LED settle", "led_settle"),

@@ -1,12 +1,15 @@
 """The ``fourpoint`` end effector: a four-point probe with LEDs, measuring photoconductance.
 
-One contact: validate the pose, move, touch down, dark sweep, LEDs on and settle, lit sweep,
-make the contact safe (source to 0 V and off, then LEDs off), lift. The LEDs' decay runs
-while the probe lifts and travels: the next dark sweep waits only for what is left of it.
+One contact: validate the pose, move, touch down, let the contact settle, dark sweep, LEDs on
+and settle, lit sweep, make the contact safe (source to 0 V and off, then LEDs off), lift. By
+default the LEDs' decay runs while the probe lifts and travels: the next dark sweep waits only
+for what is left of it. ``led_decay: in_contact`` waits it out before lifting instead (the
+paper's strictly sequential procedure).
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import logging
 from collections import deque
@@ -24,7 +27,8 @@ from labflow_fourpoint.analysis import QualityLimits, photoconductance
 
 log = logging.getLogger("labflow.fourpoint")
 
-PHASES = ("move", "touchdown", "dark_wait", "dark_sweep", "led_settle", "lit_sweep", "safe", "lift")
+PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "dark_sweep", "led_settle",
+          "lit_sweep", "safe", "decay_in_contact", "lift")
 
 
 class FourPointParams(BaseModel):
@@ -54,6 +58,16 @@ class FourPointParams(BaseModel):
         "(when the positioner takes a verify callback); None trusts the positioner",
     )
     verify_floor_A: float = Field(2e-10, gt=0, description="a contact conducts more than this")
+    contact_settle_s: float = Field(
+        0.3, ge=0, le=60, description="wait after touchdown before the first sweep")
+    contact_retries: int = Field(
+        1, ge=0, le=5, description="times a contact interrupted by a device fault (a "
+        "disconnect, an unrecovered timeout) is made safe and measured again")
+    led_decay: Literal["overlapped", "in_contact"] = Field(
+        "overlapped",
+        description="wait the LEDs' off-decay while lifting and moving on (overlapped), or "
+        "in contact before lifting (in_contact: the paper's sequential procedure)",
+    )
 
 
 @dataclass
@@ -110,8 +124,9 @@ class FourPointProbe:
 
     @staticmethod
     def estimate_contact_s(graph: Any) -> float:
-        """Modelled seconds per contact: two sweeps, the LED settle, Z down and up, a short
-        move (5 mm with a 20 degree turn, typical between neighbouring contacts)."""
+        """Modelled seconds per contact: two sweeps, the LED settle, the contact settle, Z down
+        and up, a short move (5 mm with a 20 degree turn, typical between neighbouring
+        contacts)."""
         from labflow.kinematics import MotionModel
 
         recipe = graph.recipe
@@ -119,11 +134,13 @@ class FourPointProbe:
         meter = _device_params(recipe, "meter")
         light = _device_params(recipe, "light")
         # 50 Hz mains, the slower case: the instrument's own frequency is only known once open.
-        reading = meter.get("nplc", 1.0) / 50.0 + meter.get("source_delay_s", 0.005) + 0.002
+        # Autozero doubles the conversions (the timing model in docs/simulator.md).
+        reading = 2 * meter.get("nplc", 1.0) / 50.0 + meter.get("source_delay_s", 0.25) + 0.002
         model = MotionModel()
         move = model.move_time(Pose(0, 0, 0), Pose(5.0, 0, 20.0))
         z = 2 * model.z_time(2.0)
-        return 2 * p.points * reading + light.get("settle_s", 1.5) + move + z
+        settle = light.get("settle_s", 1.0) + p.contact_settle_s
+        return 2 * p.points * reading + settle + move + z
 
     # -- one contact --
 
@@ -131,6 +148,22 @@ class FourPointProbe:
         verdict = check_contact(pose, film.region, rules=self.rules)
         if not verdict:  # never touched: stored as skipped with its reason
             return Measurement(film.id, index, pose, "skipped", False, reason=verdict.reason)
+        for attempt in range(self.p.contact_retries + 1):
+            try:
+                return await self._contact(film, pose, index)
+            except Exception as exc:
+                # A device fault mid-contact (a USB disconnect leaves the robot's position
+                # unknown): make everything safe, then the whole contact again from the move,
+                # which re-homes a reconnected positioner. A fault that persists stops the run.
+                if attempt == self.p.contact_retries:
+                    raise
+                log.warning("contact %s #%d interrupted (%s): making safe, measuring it again",
+                            film.id, index, exc)
+                with contextlib.suppress(Exception):  # each step is tried; errors are logged
+                    await self.make_safe()
+        raise AssertionError("unreachable")
+
+    async def _contact(self, film: Film, pose: Pose, index: int) -> Measurement:
         clock = clocks.get()
         self.timing = {}
         mark = clock.now()
@@ -154,6 +187,8 @@ class FourPointProbe:
             reason = f"no contact: {contact.reason}" if contact.reason else "no contact"
             return Measurement(film.id, index, pose, "failed", False, reason=reason)
         try:
+            await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
+            lap("contact_settle")
             if hasattr(self.light, "wait_dark"):
                 await self.light.wait_dark()  # what is left of the last contact's LED decay
             lap("dark_wait")
@@ -166,6 +201,9 @@ class FourPointProbe:
         finally:
             await self._safe_contact()
             lap("safe")
+        if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
+            await self.light.wait_dark()
+            lap("decay_in_contact")
         await self.motion.lift()
         lap("lift")
         self.history.append(dict(self.timing))

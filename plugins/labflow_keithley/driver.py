@@ -25,8 +25,9 @@ log = logging.getLogger("labflow.keithley")
 T = TypeVar("T")
 
 SweepMode = Literal["point", "buffered"]
-# Per reading, on top of integration and source delay: A/D, auto-zero and transfer overhead.
+# Per reading, on top of integration and source delay: A/D and transfer overhead.
 READING_OVERHEAD_S = 0.002
+AUTOZERO_FACTOR = 2  # autozero (on after *RST) adds a reference conversion to each one
 
 
 class KeithleyParams(BaseModel):
@@ -35,7 +36,9 @@ class KeithleyParams(BaseModel):
     backend: str = Field("@py", description="pyvisa backend ('@py' is pyvisa-py)")
     compliance_A: float = Field(1e-4, gt=0, le=1.05, description="current compliance")
     nplc: float = Field(1.0, ge=0.01, le=10, description="integration time in power-line cycles")
-    source_delay_s: float = Field(0.005, ge=0, le=60, description="settling before each reading")
+    source_delay_s: float = Field(
+        0.25, ge=0, le=60,
+        description="settling before each reading (the photoconductor's, in the timing model)")
     voltage_range_V: float | None = Field(None, gt=0, le=210, description="None: auto range")
     current_range_A: float | None = Field(None, gt=0, le=1.05, description="None: auto range")
     mode: SweepMode = Field("buffered", description="point: one :READ? per point")
@@ -73,7 +76,8 @@ class Keithley2400:
         return await loop.run_in_executor(self._executor, fn, *args)
 
     def _reading_s(self) -> float:
-        return self.p.nplc / self.line_hz + self.p.source_delay_s + READING_OVERHEAD_S
+        integration = AUTOZERO_FACTOR * self.p.nplc / self.line_hz
+        return integration + self.p.source_delay_s + READING_OVERHEAD_S
 
     def _write(self, line: str) -> None:
         self._inst.write(line)

@@ -36,8 +36,10 @@ class LedParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     port: str = Field(description="serial port, e.g. /dev/ttyACM0 or the simulator's pty")
     baudrate: int = Field(115200, gt=0)
-    settle_s: float = Field(1.5, ge=0, description="wait after switching on (5 time constants)")
-    decay_s: float = Field(2.0, ge=0, description="dark after switching off, before a dark sweep")
+    # The project's timing model (docs/simulator.md): 1.0 s each, five of the light's 0.2 s
+    # time constants.
+    settle_s: float = Field(1.0, ge=0, description="wait after switching on (5 time constants)")
+    decay_s: float = Field(1.0, ge=0, description="dark after switching off, before a dark sweep")
     timeout_s: float = Field(1.0, gt=0, description="for each reply")
     retries: int = Field(2, ge=0, le=10, description="re-sends after a bad or missing reply")
 

@@ -105,9 +105,11 @@ class MarlinParams(BaseModel):
         (50.0, 8.0, 45.0), description="G28 speeds of XY, Z, yaw (for its timeout)")
     homing_bump_mm: tuple[float, float, float] = Field(
         (5.0, 2.0, 5.0), description="back-off before the slow second touch: XY, Z, yaw")
-    travel_z_mm: float = Field(5.0, description="Z for XY/yaw moves, clear of the sample")
+    # The timing model (docs/simulator.md): travel 2 mm above the simulated lab's 1 mm glass
+    # top, the last 0.3 mm (plus the 0.05 mm press) at 1 mm/s.
+    travel_z_mm: float = Field(3.0, description="Z for XY/yaw moves, clear of the sample")
     clearance_mm: float = Field(0.3, gt=0, description="fast approach stops this far above")
-    z_slow_mm_s: float = Field(0.5, gt=0, description="final approach speed")
+    z_slow_mm_s: float = Field(1.0, gt=0, description="final approach speed")
     overtravel_mm: float = Field(0.05, ge=0, le=MAX_OVERTRAVEL_MM, description="press past")
     contact_retries: int = Field(2, ge=0, le=5)
     retry_step_mm: float = Field(0.05, gt=0, le=MAX_OVERTRAVEL_MM)

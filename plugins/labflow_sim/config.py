@@ -6,7 +6,7 @@
     head:   {r0_mm: 25.0, probe_mm: 4.5}
     marlin: {planner_blocks: 4, z: {speed: 10, accel: 100}}      # marlin.MarlinConfig
     keithley: {model: "2400", message_s: 0.002}                 # keithley.KeithleyConfig
-    leds:   {channels: 4, tau_s: 0.3}                           # leds.LedConfig
+    leds:   {channels: 4, tau_s: 0.2}                           # leds.LedConfig
     profilometer: {range_mm: 1.0}                               # gauge.GaugeConfig
     faults: {rates: {marlin: {corrupt: 0.01}},                  # faults.FaultsConfig
              events: [{device: marlin, kind: disconnect, at_s: 60, duration_s: 2}]}

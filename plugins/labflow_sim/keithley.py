@@ -4,9 +4,13 @@ Reach it with pyvisa and pyvisa-py as ``TCPIP::127.0.0.1::PORT::SOCKET`` with ``
 terminations. The current it reads comes from the lab: the conductance under the probe's tips
 at that instant, under the illumination of that instant (``sample(t) -> siemens``).
 
-Timing: every message costs ``message_s`` (parsing and bus turnaround); every reading costs
-the source delay plus the trigger delay plus the integration time, NPLC / line frequency per
-A/D conversion (one per measured function, times the filter count when the filter is on).
+Timing (the project's hardware timing model, docs/simulator.md): every message costs
+``message_s`` (parsing); one holding a query costs ``round_trip_s`` instead (the host's write,
+the bus turnaround and the answer back); an answer carrying more than one reading adds
+``reading_transfer_s`` per reading. Every reading costs the source delay plus the trigger delay
+plus the integration, NPLC / line frequency per A/D conversion (one per measured function,
+times the filter count when the filter is on, doubled by autozero's reference conversions),
+plus ``reading_overhead_s``.
 ``docs/simulator.md`` lists the commands, the defaults and the error codes.
 """
 
@@ -54,6 +58,12 @@ class KeithleyConfig(BaseModel):
     model: Literal["2400", "2425"] = "2400"
     port: int = Field(0, ge=0, le=65535, description="TCP port on 127.0.0.1 (0: any free one)")
     message_s: float = Field(0.002, ge=0, description="cost of handling one message")
+    round_trip_s: float = Field(
+        0.030, ge=0, description="cost of a message holding a query, in place of message_s")
+    reading_transfer_s: float = Field(
+        0.005, ge=0, description="per reading sent back, in answers of more than one reading")
+    reading_overhead_s: float = Field(
+        0.0017, ge=0, description="A/D and processing time per reading, beyond integration")
     auto_delay_s: float = Field(0.001, ge=0, description="source delay while SOUR:DEL:AUTO ON")
     noise_floor_a: float = Field(2e-12, ge=0, description="current noise at NPLC 1, amps")
     noise_range: float = Field(1e-5, ge=0, description="current noise per amp of range")
@@ -166,6 +176,7 @@ class KeithleySim:
         self._short = False
         self._t_ref = 0.0
         self._level = 0.0
+        self._answer_readings = 0  # readings formatted into the answer being built
         self._server: asyncio.AbstractServer | None = None
         self._lock = asyncio.Lock()
         self._conns: set[asyncio.StreamWriter] = set()
@@ -225,6 +236,7 @@ class KeithleySim:
         if not message:
             return None
         self.plan.count("keithley")
+        self._answer_readings = 0
         await asyncio.sleep(self.config.message_s)
         try:
             commands = parse_commands(message)
@@ -232,6 +244,7 @@ class KeithleySim:
             self.errors.push(exc.code)
             return None
         if any(c.query for c in commands):
+            await asyncio.sleep(max(0.0, self.config.round_trip_s - self.config.message_s))
             fault = self.plan.take("keithley", "timeout")
             if fault is not None:
                 self.plan.record(fault, message=message)
@@ -249,6 +262,9 @@ class KeithleySim:
                 continue
             if command.query and answer is not None:
                 answers.append(answer)
+        if self._answer_readings > 1:  # a buffered sweep's data coming back over the bus
+            await asyncio.sleep(self._answer_readings * self.config.reading_transfer_s)
+        self._answer_readings = 0
         return ";".join(answers) if answers else None
 
     async def _run(self, command: Command) -> str | None:
@@ -267,8 +283,11 @@ class KeithleySim:
         conversions = max(1, sum(f in s.sense for f in ("VOLT", "CURR")))
         if s.filter_on and s.filter_type == "REP":
             conversions *= s.filter_count
+        if s.autozero:  # a zero-reference conversion beside each signal conversion
+            conversions *= 2
         delay = self.config.auto_delay_s if s.delay_auto else s.delay
-        return delay + s.trig_delay, conversions * s.nplc / s.line_freq
+        integration = conversions * s.nplc / s.line_freq + self.config.reading_overhead_s
+        return delay + s.trig_delay, integration
 
     def _levels(self, n: int) -> list[float]:
         s = self.s
@@ -352,6 +371,7 @@ class KeithleySim:
         return readings
 
     def format(self, readings: list[Reading]) -> str:
+        self._answer_readings += len(readings)
         out = []
         for r in readings:
             values = (r.volt, r.curr, r.res, r.time, float(r.status))

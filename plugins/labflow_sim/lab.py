@@ -68,7 +68,10 @@ class SimLab:
                  in_process: bool = True, slide_exchange_s: float = 30.0) -> None:
         self.config = config or SimConfig()
         self.slide_exchange_s = slide_exchange_s
-        self._presented: dict[str, Any] = {}  # batch -> slide at the imaging station
+        # batch -> slide at the imaging station, until it is loaded: a campaign holds at most
+        # two slides (the bed's and the station's), never every slide it has seen.
+        self._presented: dict[str, Any] = {}
+        self._presented_count = 0
         self._loaded: set[str] = set()
         self._station_free: asyncio.Event | None = None
         self.truth_dir = Path(truth_dir) if truth_dir else None
@@ -146,9 +149,9 @@ class SimLab:
         from labflow_sim.render import SimCamera
         from labflow_sim.slide import Slide
 
-        if batch in self._presented:
+        if batch in self._presented or batch in self._loaded:
             raise ValueError(f"slide '{batch}' was presented already")
-        if self._presented:
+        if self._presented_count:
             assert self._station_free is not None
             await self._station_free.wait()  # the imaging station holds one slide
             self._station_free.clear()
@@ -156,11 +159,12 @@ class SimLab:
             slide, self._opened_slide = self._opened_slide, None
         else:
             cfg = self.config.slide
-            seed = cfg.seed + len(self._presented)
+            seed = cfg.seed + self._presented_count
             slide = await asyncio.to_thread(Slide.generate, cfg.model_copy(update={"seed": seed}))
             look = self.config.resolve_look(seed)
             _CAMERAS[self._camera_address] = SimCamera(slide, self.config.camera, look)
         self._presented[batch] = slide
+        self._presented_count += 1
         await asyncio.to_thread(dump_truth, slide, self._truth_dir / "slides" / batch,
                                 None, self.truth_maps)
         self.truth.record("slide_presented", clock.get().now(), batch=batch,
@@ -169,11 +173,11 @@ class SimLab:
 
     async def load(self, batch: str) -> None:
         """Move batch's presented slide onto the probe bed (the probe must be up)."""
+        if batch in self._loaded:
+            return
         slide = self._presented.get(batch)
         if slide is None:
             raise ValueError(f"slide '{batch}' was never presented to the camera")
-        if batch in self._loaded:
-            return
         if slide is not self.slide:
             self.gantry.load(slide)  # refuses with the probe down, before any time passes
             await clock.get().sleep(self.slide_exchange_s)
@@ -181,6 +185,7 @@ class SimLab:
             self.slide = slide
             self.camera = camera_at(self._camera_address)
         self._loaded.add(batch)
+        del self._presented[batch]  # on the bed now; the one before it can be freed
         assert self._station_free is not None
         self._station_free.set()
         self.truth.record("slide_loaded", clock.get().now(), batch=batch, seed=slide.config.seed)

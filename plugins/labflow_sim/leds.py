@@ -40,7 +40,8 @@ class LedConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     channels: int = Field(4, ge=1, le=16)
-    tau_s: float = Field(0.3, gt=0, description="time constant of the light's rise and decay")
+    # 0.2 s: the timing model's 1.0 s LED on-settle and off-decay are five time constants.
+    tau_s: float = Field(0.2, gt=0, description="time constant of the light's rise and decay")
     weights: list[float] | None = Field(
         None, description="each channel's share of full illumination (default: equal)")
 

@@ -21,7 +21,7 @@ CONFIG = [
     ":SENS:CURR:PROT 0.0001",
     ":SENS:CURR:RANG:AUTO ON",
     ":SENS:CURR:NPLC 1",
-    ":SOUR:DEL 0.005",
+    ":SOUR:DEL 0.25",
     ":FORM:ELEM VOLT,CURR,STAT",
     ":TRIG:COUN 1",
     ":SYST:LFR?",

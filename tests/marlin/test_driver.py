@@ -87,11 +87,11 @@ def test_touchdown_moves_z_alone_fast_then_slow(tiny):
         contact = await marlin.touchdown()
         assert contact.ok and contact.z_mm == pytest.approx(0.95)
         # Fast to 0.3 mm above the surface, then slowly to 0.05 mm past it.
-        assert tiny.commands[before:] == ["G1 Z1.3 F600", "M400", "G1 Z0.95 F30", "M400"]
+        assert tiny.commands[before:] == ["G1 Z1.3 F600", "M400", "G1 Z0.95 F60", "M400"]
         before = len(tiny.commands)
         await marlin.lift()  # a lift is confirmed
-        assert tiny.commands[before:] == ["G1 Z5 F600", "M400", "M114"]
-        assert tiny.pos["Z"] == 5.0
+        assert tiny.commands[before:] == ["G1 Z3 F600", "M400", "M114"]
+        assert tiny.pos["Z"] == 3.0
         await marlin.close()
 
     run_sim(main)

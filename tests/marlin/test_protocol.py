@@ -196,9 +196,9 @@ def test_one_g1_per_contact_with_the_pivot_transfer(peer):
         # Lower the probe, then move again: Z rises alone before the XY/yaw move.
         lowering = asyncio.ensure_future(marlin.move_z(2.0))
         expected = [("G1 Z2 F600", []), ("M400", []),  # going down: no M114 per step
-                    ("G1 Z5 F600", []), ("M400", []), ("M114", [position(37.5, 36.65, 5, 30)]),
+                    ("G1 Z3 F600", []), ("M400", []), ("M114", [position(37.5, 36.65, 3, 30)]),
                     ("G1 X60 Y40 A0 F6000", []), ("M400", []),
-                    ("M114", [position(60.0, 40.0, 5.0, 0.0)])]
+                    ("M114", [position(60.0, 40.0, 3.0, 0.0)])]
         for n, (command, replies) in enumerate(expected, start=7):
             if n == 9:
                 await lowering

@@ -80,9 +80,11 @@ def test_mnemonics_short_long_any_case_and_chained(run_lab, visa):
 
 
 @pytest.mark.parametrize(("settings", "per_point"), [
-    ("", 0.001 + 1 / 60),  # auto source delay, NPLC 1 at 60 Hz
-    (":SOUR:DEL 0.005;:SENS:CURR:NPLC 0.1", 0.005 + 0.1 / 60),
-    (":SYST:LFR 50;:SENS:CURR:NPLC 2;:TRIG:DEL 0.01", 0.001 + 0.01 + 2 / 50),
+    # autozero doubles each conversion; 1.7 ms of A/D overhead per reading
+    ("", 0.001 + 2 / 60 + 0.0017),  # auto source delay, NPLC 1 at 60 Hz: 35 ms of reading
+    (":SOUR:DEL 0.005;:SENS:CURR:NPLC 0.1", 0.005 + 2 * 0.1 / 60 + 0.0017),
+    (":SYST:LFR 50;:SENS:CURR:NPLC 2;:TRIG:DEL 0.01", 0.001 + 0.01 + 2 * 2 / 50 + 0.0017),
+    (":SYST:AZER OFF", 0.001 + 1 / 60 + 0.0017),
 ])
 def test_a_40_point_sweep_returns_40_readings_at_the_modelled_pace(run_lab, visa, place,
                                                                    settings, per_point):
@@ -96,13 +98,15 @@ def test_a_40_point_sweep_returns_40_readings_at_the_modelled_pace(run_lab, visa
         text = await asyncio.to_thread(k.query, ":READ?")
         elapsed = loop.time() - t0
         await asyncio.to_thread(k.close)
-        return text, elapsed, lab.config.keithley.message_s
+        return text, elapsed, lab.config.keithley
 
-    text, elapsed, message_s = run_lab(body)
+    text, elapsed, config = run_lab(body)
     values = np.array(text.split(","), float).reshape(-1, 2)
     assert values.shape == (40, 2)
     assert np.allclose(values[:, 0], np.linspace(-40, 40, 40))
-    assert elapsed == pytest.approx(message_s + 40 * per_point, abs=1e-9)
+    # one query's round trip, the 40 readings, and their transfer back in one answer
+    transfer = 40 * config.reading_transfer_s
+    assert elapsed == pytest.approx(config.round_trip_s + 40 * per_point + transfer, abs=1e-9)
 
 
 def _slope(text: str) -> float:

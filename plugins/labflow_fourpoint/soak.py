@@ -1,0 +1,131 @@
+"""Crash soaks on the simulated lab: ``labflow run`` killed at random moments, then resumed.
+
+The stack is the real one (the engine, the Marlin, Keithley and LED drivers on their wires,
+the ``fourpoint`` effector) on hand-placed poses from ``throughput.contact_poses``, so a soak
+needs no vision models. Used by ``tests/soak`` (a short soak) and by
+``labflow bench campaign --soak-kills N`` (a long one).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SOAK_RECIPE = """
+name: soak
+seed: {seed}
+clock: {{simulated: true, time_scale: {time_scale}}}
+devices:
+  lab: {{plugin: sim-lab, params: {{seed: {seed}, truth_maps: false, truth_dir: "{truth}"}}}}
+  motion: {{plugin: marlin, params: {{port: "${{lab.marlin}}", surface_z_mm: 1.0,
+                                      home_on_open: true}}}}
+  meter: {{plugin: keithley2400, params: {{resource: "${{lab.keithley}}", mode: buffered}}}}
+  light: {{plugin: led-board, params: {{port: "${{lab.leds}}"}}}}
+effector:
+  plugin: fourpoint
+  devices: {{motion: motion, meter: meter, light: light}}
+  params: {{v_start: -40, v_stop: 40, points: 40}}
+pipeline:
+  - stage: hand-poses
+    devices: {{lab: lab}}
+    params: {{poses: [{poses}]}}
+  - stage: measure
+"""
+
+Row = tuple[int, str, float | None]  # (row id, status, wall time of the commit)
+
+
+def write_recipe(path: Path, films: int, truth_dir: Path, seed: int = 0,
+                 time_scale: float = 1000.0) -> set[tuple[str, int]]:
+    """A soak recipe on the first ``films`` films; returns the (film, index) of every pose."""
+    from labflow_fourpoint.throughput import contact_poses
+    from labflow_sim.slide import Slide
+
+    centroids = {f.id: f.centroid for f in Slide.generate(seed=seed).film_set().films}
+    targets = contact_poses(seed, films=films)
+    poses, expected, counts = [], set(), {}
+    for film, p in targets:
+        cx, cy = centroids[film]
+        poses.append(f"{{film: {film}, dx_mm: {p.x - cx:.6f}, dy_mm: {p.y - cy:.6f}, "
+                     f"theta_deg: {p.theta_deg:.4f}}}")
+        counts[film] = counts.get(film, -1) + 1
+        expected.add((film, counts[film]))
+    path.write_text(SOAK_RECIPE.format(seed=seed, time_scale=time_scale, truth=truth_dir,
+                                       poses=", ".join(poses)))
+    return expected
+
+
+def labflow(*args: str, **kw: Any) -> subprocess.Popen:
+    """``labflow ARGS`` in a child process, as a user starts it."""
+    return subprocess.Popen([sys.executable, "-m", "labflow", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ), **kw)
+
+
+def committed(run_dir: Path) -> dict[tuple[str, int], Row]:
+    """Every committed measurement: (film, index) -> (row id, status, commit wall time)."""
+    db_path = run_dir / "store.sqlite"
+    if not db_path.exists():
+        return {}
+    db = sqlite3.connect(db_path)
+    try:
+        rows = db.execute("SELECT film, idx, id, status, t_wall FROM measurements").fetchall()
+    except sqlite3.OperationalError:  # killed before the schema was written
+        rows = []
+    finally:
+        db.close()
+    return {(f, i): (rid, status, t) for f, i, rid, status, t in rows}
+
+
+@dataclass
+class SoakReport:
+    kills: int = 0
+    committed_at_kill: list[int] = field(default_factory=list)
+    lost: list[tuple[str, int]] = field(default_factory=list)  # committed, then gone
+    rewritten: list[tuple[str, int]] = field(default_factory=list)  # committed twice
+    final: dict[tuple[str, int], Row] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
+    resume_rc: int | None = None
+    resume_err: str = ""
+
+
+def kill_soak(recipe: Path, run_dir: Path, delays_s: list[float],
+              final_scale: str = "1e6") -> SoakReport:
+    """Start (or resume) the run and SIGKILL it after each delay; then resume to the end.
+
+    After every kill, each measurement committed before it must still be there, unchanged
+    (same row, same commit time): nothing committed is lost or measured again.
+    """
+    report = SoakReport()
+    seen: dict[tuple[str, int], Row] = {}
+    for delay in delays_s:
+        # A run killed before it made its directory is started afresh, as a user would.
+        where = ["--resume" if (run_dir / "store.sqlite").exists() else "--out", str(run_dir)]
+        proc = labflow("run", str(recipe), *where)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=30)
+        now = committed(run_dir)
+        report.lost += [k for k in seen if k not in now]
+        report.rewritten += [k for k, row in seen.items() if k in now and now[k] != row]
+        report.committed_at_kill.append(len(now))
+        report.kills += 1
+        seen = now
+    where = ["--resume" if (run_dir / "store.sqlite").exists() else "--out", str(run_dir)]
+    final = labflow("run", str(recipe), *where, "--time-scale", final_scale)
+    _, err = final.communicate(timeout=600)
+    report.resume_rc, report.resume_err = final.returncode, err
+    report.final = committed(run_dir)
+    report.lost += [k for k in seen if k not in report.final]
+    report.rewritten += [k for k, row in seen.items()
+                         if k in report.final and report.final[k] != row]
+    summary = run_dir / "summary.json"
+    report.summary = json.loads(summary.read_text()) if summary.exists() else {}
+    return report

@@ -86,7 +86,7 @@ class AnalysisHub:
 
     def write(self, run_dir: Path) -> None:
         if self.results:
-            text = json.dumps(_jsonable(self.results), indent=1, allow_nan=False)
+            text = json.dumps(self.results, indent=1, allow_nan=False)
             (run_dir / ANALYSIS_FILE).write_text(text)
 
     # -- scheduling --
@@ -130,9 +130,12 @@ class AnalysisHub:
                 continue
             result = await self._call(name, analyser.analyse, films, ms)
             if result is not None:
-                self.results.setdefault(batch, {})[name] = result
+                self.results.setdefault(batch, {})[name] = _jsonable(result)  # maps dropped
                 data = {**result, "batch": batch, "analyser": name}
                 self._publish(Event("slide_analysis", data, self._now()))
+        # The slide is analysed: drop what was kept for it, so a campaign stays flat.
+        self._films.pop(batch, None)
+        self._measured.pop(batch, None)
 
     async def _call(self, name: str, fn: Callable[..., dict], *args: Any) -> dict | None:
         try:

@@ -271,6 +271,9 @@ class RerunSink:
         if self.current is not None:
             self.rec.log(f"slide/{self.current}", self.rr.Clear(recursive=True))
             self.retired.add(self.current)
+            # A long campaign must not keep every slide's films (their regions) alive.
+            old = self.current
+            self.films = {key: f for key, f in self.films.items() if key[0] != old}
         self.current = batch
         for draw, args in self.held.pop(batch, []):
             draw(batch, *args)

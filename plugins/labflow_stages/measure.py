@@ -105,6 +105,9 @@ class MeasureStage:
                 m = await ctx.effector.measure(film, target.pose, target.index)
             await ctx.record(plan.batch, m)
             await emit(m)
+        # The slide is done: let its films (regions, crops) go, or a campaign grows per slide.
+        for key in [key for key in films if key[0] == plan.batch]:
+            del films[key]
 
 
 def _refusal(target: Target, film: Film | None, accepted: dict[str, list[Pose]], rules: Any) -> str:

@@ -160,6 +160,24 @@ class PolygonRegion:
         return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+def _cells(coord: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per axis: the cell a bilinear read starts from, the fraction into it, and whether the
+    coordinate lies more than half a pixel beyond the ``n`` pixels."""
+    # minimum/maximum rather than np.clip: this runs for every contact check, and np.clip's
+    # Python-level overhead was a third of its cost on short segments.
+    i0 = np.minimum(np.maximum(np.floor(coord).astype(np.intp), 0), n - 2)
+    frac = np.minimum(np.maximum(coord - i0, 0.0), 1.0)
+    return i0, frac, (coord < -0.5) | (coord > n - 0.5)
+
+
+def _mix(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, fx: np.ndarray,
+         fy: np.ndarray) -> np.ndarray:
+    """Bilinear mix of a cell's corners (top-left, top-right, bottom-left, bottom-right)."""
+    top = a + fx * (b - a)
+    bottom = lo + fx * (hi - lo)
+    return top + fy * (bottom - top)
+
+
 def sample_bilinear(
     raster: np.ndarray, frame: PixelFrame, pts: np.ndarray, outside: float = 0.0
 ) -> np.ndarray:
@@ -169,20 +187,12 @@ def sample_bilinear(
     """
     px = frame.to_px(pts)
     h, w = raster.shape
-    x, y = px[..., 0], px[..., 1]
-    # minimum/maximum rather than np.clip: this runs for every contact check, and np.clip's
-    # Python-level overhead was a third of its cost on short segments.
-    x0 = np.minimum(np.maximum(np.floor(x).astype(np.intp), 0), w - 2)
-    y0 = np.minimum(np.maximum(np.floor(y).astype(np.intp), 0), h - 2)
-    fx = np.minimum(np.maximum(x - x0, 0.0), 1.0)
-    fy = np.minimum(np.maximum(y - y0, 0.0), 1.0)
+    x0, fx, off_x = _cells(px[..., 0], w)
+    y0, fy, off_y = _cells(px[..., 1], h)
     flat = raster.ravel()  # a view for the contiguous rasters regions keep
     i = y0 * w + x0
-    top = flat[i] + fx * (flat[i + 1] - flat[i])
-    bottom = flat[i + w] + fx * (flat[i + w + 1] - flat[i + w])
-    val = top + fy * (bottom - top)
-    off = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
-    return np.where(off, outside, val)
+    val = _mix(flat[i], flat[i + 1], flat[i + w], flat[i + w + 1], fx, fy)
+    return np.where(off_x | off_y, outside, val)
 
 
 def exact_edt(binary: np.ndarray) -> np.ndarray:
@@ -210,20 +220,12 @@ def sample_bilinear_grid(
     once per row and column: a 64 x 64 grid costs a third as much.
     """
     h, w = raster.shape
-    x = (np.asarray(xs, float) - frame.origin[0]) / frame.mm_per_px
-    y = (np.asarray(ys, float) - frame.origin[1]) / frame.mm_per_px
-    x0 = np.minimum(np.maximum(np.floor(x).astype(np.intp), 0), w - 2)
-    y0 = np.minimum(np.maximum(np.floor(y).astype(np.intp), 0), h - 2)
-    fx = np.minimum(np.maximum(x - x0, 0.0), 1.0)[None, :]
-    fy = np.minimum(np.maximum(y - y0, 0.0), 1.0)[:, None]
+    x0, fx, off_x = _cells((np.asarray(xs, float) - frame.origin[0]) / frame.mm_per_px, w)
+    y0, fy, off_y = _cells((np.asarray(ys, float) - frame.origin[1]) / frame.mm_per_px, h)
     r, c = y0[:, None], x0[None, :]
-    a, b = raster[r, c], raster[r, c + 1]
-    lo, hi = raster[r + 1, c], raster[r + 1, c + 1]
-    top = a + fx * (b - a)
-    bottom = lo + fx * (hi - lo)
-    val = top + fy * (bottom - top)
-    off = ((x < -0.5) | (x > w - 0.5))[None, :] | ((y < -0.5) | (y > h - 0.5))[:, None]
-    return np.where(off, outside, val)
+    val = _mix(raster[r, c], raster[r, c + 1], raster[r + 1, c], raster[r + 1, c + 1],
+               fx[None, :], fy[:, None])
+    return np.where(off_x[None, :] | off_y[:, None], outside, val)
 
 
 class MaskRegion:

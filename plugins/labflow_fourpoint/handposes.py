@@ -67,5 +67,5 @@ class HandPoses:
             targets.append(Target(hp.film, index, Pose(cx + hp.dx_mm, cy + hp.dy_mm, hp.theta_deg)))
         used = [by_id[f] for f in dict.fromkeys(t.film for t in targets)]
         await emit(FilmSet(used))
-        await ctx.publish("plan", targets=targets)
+        await ctx.publish("plan", batch="0", targets=targets, stage="hand-poses")
         await emit(Plan(targets, Pose(*self.p.start), films=used))

@@ -83,7 +83,7 @@ class PlanStage:
             start = await device.position() if device is not None else Pose(*self.params.start)
             plan = await asyncio.to_thread(self.plan, item, start, model)
             await ctx.publish("plan", batch=item.batch, targets=plan.targets,
-                              length_mm=plan.length_mm, travel_s=plan.travel_s)
+                              length_mm=plan.length_mm, travel_s=plan.travel_s, stage="plan")
             await emit(plan)
 
     def _seed_from_recipe(self, ctx: Any) -> None:

@@ -16,6 +16,12 @@ the curves and the trend together.
 The recording always goes to ``run.rrd``; ``viewer: web`` or ``native`` also streams it to a
 viewer child process (see :mod:`labflow_rerun.viewer`). A viewer that fails is detached with one
 warning and the recording goes on.
+
+A campaign's recording comes in parts: each slide after the first starts the next free
+``run-N.rrd`` (as a resumed session does), all under one recording id, so the viewer shows them
+as one. The SDK's file sink indexes every chunk it writes, and for every entity path, until its
+file is closed; one file for a day's slides would hold that index for the whole day and make
+the process grow slide by slide. A finished part is closed, footer and all.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -70,6 +77,9 @@ class RerunParams(BaseModel):
     differences: dict[str, tuple[str, str]] = Field(
         default_factory=dict, description="extra curves: name -> [array a, array b], a - b"
     )
+    part_per_slide: bool = Field(
+        True, description="start a new run-N.rrd at each new slide (bounded memory)"
+    )
 
 
 class RerunSink:
@@ -96,16 +106,15 @@ class RerunSink:
         self.value_field = p.value_field or (fields[0] if fields else None)
         self.run_dir = Path(run.run_dir)
         self.rec = rr.RecordingStream("labflow", recording_id=str(self.run_dir.resolve()))
-        self.path = _next_free(self.run_dir / "run.rrd")
+        self.paths = [_next_free(self.run_dir / "run.rrd")]
         self.viewer = self._start_viewer()
-        sinks: list[Any] = [rr.FileSink(self.path)]
-        if self.viewer is not None:
-            sinks.append(rr.GrpcSink(self.viewer.grpc_url))
         unit = run.schema.arrays[self.x_array].unit if self.x_array else ""
         self.curve_timeline = _axis_name(self.x_array, unit) if self.x_array else None
         trend = f"{self.value_field or 'value'} vs {p.trend_key}" if p.trend_key else "trend"
-        blueprint = default_blueprint([*self.y_arrays, *p.differences], trend, self.curve_timeline)
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        self.blueprint = default_blueprint(
+            [*self.y_arrays, *p.differences], trend, self.curve_timeline
+        )
+        self._set_sinks()
         if self.viewer is not None and self.viewer.url:
             print(f"labflow: web viewer at {self.viewer.url}", file=sys.stderr, flush=True)
         self.films: dict[tuple[str, str], Film] = {}
@@ -114,9 +123,34 @@ class RerunSink:
         self.t_sim = 0.0
         self.imaged: set[str] = set()
         self.current: str | None = None
+        self.measuring = False  # whether a measure stage publishes its plans
         self.held: dict[str, list[tuple[Any, tuple]]] = {}
         self.retired: set[str] = set()
         self.trend: dict[tuple[str, str], list[float]] = {}
+
+    @property
+    def path(self) -> Path:
+        """The part being written."""
+        return self.paths[-1]
+
+    def _start_part(self) -> None:
+        """Write from here on to the next free run-N.rrd.
+
+        Replacing the sinks flushes and closes the last part's file. The viewer's connection
+        is replaced too: same recording id, so it goes on showing one recording.
+        """
+        self.paths.append(_next_free(self.run_dir / "run.rrd", taken=self.paths))
+        self._set_sinks()
+
+    def _set_sinks(self) -> None:
+        rr = self.rr
+        sinks: list[Any] = [rr.FileSink(self.path)]
+        if self.viewer is not None:
+            sinks.append(rr.GrpcSink(self.viewer.grpc_url))
+        # The layout goes with the first part only: sent again with every part, the SDK keeps
+        # each copy (the viewer applies the first one to the whole recording anyway).
+        first = len(self.paths) == 1
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
 
     def _start_viewer(self) -> viewers.ViewerProcess | None:
         """The viewer child the params ask for, or None; a failure is one warning, not fatal."""
@@ -169,11 +203,25 @@ class RerunSink:
         targets: list,
         start: Any = None,
         contact_mm: float | None = None,
+        stage: str | None = None,
         **_: Any,
     ) -> None:
-        rr = self.rr
-        self._bring_on(batch)
+        """The measure stage's plan puts its slide on the stage.
+
+        A planner's plan comes earlier: in a campaign, while the slide before is still being
+        measured. It is drawn only if its slide is already on, or if nothing measures (a
+        plan-only recipe); the measure stage publishes the plan again when it gets there.
+        """
         self.contact_mm = contact_mm or self.contact_mm
+        if stage == "measure":
+            self.measuring = True
+        elif self.measuring and batch != self.current:
+            return
+        self._bring_on(batch)
+        self._draw_plan(batch, targets, start)
+
+    def _draw_plan(self, batch: str, targets: list, start: Any) -> None:
+        rr = self.rr
         for t in targets:
             self._contact(batch, t.film, t.index, t.pose, "planned")
         path = [[t.pose.x, t.pose.y] for t in targets]
@@ -266,9 +314,12 @@ class RerunSink:
         return False  # a retired slide's late map: not drawn over the next slide
 
     def _bring_on(self, batch: str) -> None:
-        if batch == self.current:
+        if batch == self.current or batch in self.retired:  # a slide does not come back
             return
         if self.current is not None:
+            if self.p.part_per_slide:
+                self.rec.flush(timeout_sec=FLUSH_S)
+                self._start_part()
             self.rec.log(f"slide/{self.current}", self.rr.Clear(recursive=True))
             self.retired.add(self.current)
             # A long campaign must not keep every slide's films (their regions) alive.
@@ -420,10 +471,10 @@ def _axis_name(array: str, unit: str) -> str:
     return f"{array} (m{unit})" if len(unit) == 1 else f"{array} x{X_SCALE}"
 
 
-def _next_free(path: Path) -> Path:
-    """run.rrd, or run-2.rrd ... for a resumed run, so no session's recording is overwritten."""
+def _next_free(path: Path, taken: Sequence[Path] = ()) -> Path:
+    """run.rrd, or run-2.rrd ... : the first part no session or earlier slide has written."""
     n, candidate = 1, path
-    while candidate.exists():
+    while candidate.exists() or candidate in taken:
         n += 1
         candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
     return candidate

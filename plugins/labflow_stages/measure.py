@@ -83,6 +83,7 @@ class MeasureStage:
             targets=targets,
             start=plan.start,
             contact_mm=rules.probe_length if rules else None,
+            stage="measure",
         )
         accepted: dict[str, list[Pose]] = {}
         for target in targets:

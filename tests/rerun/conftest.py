@@ -12,16 +12,22 @@ from labflow.protocols import ArraySpec, FieldSpec, MeasurementSchema, RunInfo
 
 
 def _read(path: Path) -> dict[str, dict[str, list[Any]]]:
-    """entity path -> component (or timeline) name -> one value per row, over all chunks."""
+    """entity path -> component (or timeline) name -> one value per row, over all chunks.
+
+    ``path`` is one .rrd file, or a run directory: then every part, in the order written.
+    """
     from rerun.chunk import RrdReader
 
+    from labflow_rerun.view import recordings
+
     out: dict[str, dict[str, list[Any]]] = {}
-    for chunk in RrdReader(path).stream():
-        batch = chunk.to_record_batch()
-        columns = out.setdefault(chunk.entity_path, {})
-        for name in batch.schema.names:
-            if name != "rerun.controls.RowId":
-                columns.setdefault(name, []).extend(batch.column(name).to_pylist())
+    for part in recordings(path) if path.is_dir() else [path]:
+        for chunk in RrdReader(part).stream():
+            batch = chunk.to_record_batch()
+            columns = out.setdefault(chunk.entity_path, {})
+            for name in batch.schema.names:
+                if name != "rerun.controls.RowId":
+                    columns.setdefault(name, []).extend(batch.column(name).to_pylist())
     return out
 
 

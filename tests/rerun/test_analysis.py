@@ -165,7 +165,7 @@ def test_the_slide_view_shows_the_slide_being_measured_and_clears_the_last_one(p
     plan("1", "A1")  # slide 1 on the stage: slide 0 is cleared
     sink.handle(analysis("A1", 2e-7, 0.3, map=film_map()))  # late: not drawn over slide 1
     sink.close()
-    rows = read_rrd(probe_run.run_dir / "run.rrd")
+    rows = read_rrd(probe_run.run_dir)  # both parts: slide 1 went to run-2.rrd
     clear = rows["/slide/0"]
     assert clear["Clear:is_recursive"] == [[True]]
     assert clear["measurement"] == [1]  # after measurement 1 of slide 0
@@ -173,6 +173,44 @@ def test_the_slide_view_shows_the_slide_being_measured_and_clears_the_last_one(p
     assert len(rows["/slide/0/maps/A1"]["Image:buffer"]) == 1
     medians = rows["/trend/0/medians/A1"]["Points2D:positions"]
     assert [pytest.approx([0.3, math.log10(2e-7)])] in medians  # the trend still has it
+
+
+def test_a_planners_early_plan_for_the_next_slide_does_not_take_the_stage(probe_run, read_rrd):
+    """In a campaign the plan stage plans slide 1 while slide 0 is still measured; only the
+    measure stage's plan (or, with no measure stage, the planner's) brings a slide on."""
+    sink = sink_for(probe_run)
+    targets = [Target("A1", 0, Pose(2, 2, 10)), Target("A1", 1, Pose(2, 3, 10))]
+
+    def plan(batch: str, stage: str) -> None:
+        sink.handle(Event("plan", {"batch": batch, "targets": targets, "stage": stage}))
+
+    def measure(batch: str, i: int) -> None:
+        m = Measurement("A1", i, targets[i].pose, "measured", True, fields={"g_ph_S": 1e-7})
+        sink.handle(Event("measurement", {"batch": batch, "measurement": m}))
+
+    plan("0", "plan")
+    plan("0", "measure")
+    measure("0", 0)
+    plan("1", "plan")  # early: slide 0 is still on
+    measure("0", 1)
+    plan("1", "measure")
+    measure("1", 0)
+    sink.close()
+    assert [p.name for p in sink.paths] == ["run.rrd", "run-2.rrd"]
+    rows = read_rrd(probe_run.run_dir)
+    assert rows["/slide/0"]["measurement"] == [1]  # cleared once, after its second contact
+    assert "/slide/1" not in rows  # never cleared: it came on once and stayed
+    assert set(rows["/slide/1/path"]["measurement"]) == {1}  # drawn when it came on
+
+
+def test_with_no_measure_stage_each_planned_slide_takes_the_stage(probe_run, read_rrd):
+    sink = sink_for(probe_run)
+    for batch in "01":
+        targets = [Target("A1", 0, Pose(2, 2, 10))]
+        sink.handle(Event("plan", {"batch": batch, "targets": targets, "stage": "plan"}))
+    sink.close()
+    rows = read_rrd(probe_run.run_dir)
+    assert "/slide/0" in rows and "/slide/1/path" in rows
 
 
 def test_the_rectified_image_is_the_slide_placed_by_its_frame_and_the_raw_one_is_not(

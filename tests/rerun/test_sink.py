@@ -89,3 +89,46 @@ def test_a_resumed_run_writes_a_second_recording_beside_the_first(tmp_path):
     for _ in range(2):
         RerunSink(RunInfo(tmp_path, "t", 0, schema)).close()
     assert (tmp_path / "run.rrd").exists() and (tmp_path / "run-2.rrd").exists()
+
+
+def _three_slides(run: RunInfo, **params) -> RerunSink:
+    """Slides 0, 1, 2, one measurement each, the sink left open after the last."""
+    sink = RerunSink(run, **params)
+    for i, batch in enumerate("012"):
+        m = Measurement("F1", 0, Pose(1, 2, 0), "measured", True, fields={"x": float(i)})
+        sink.handle(Event("measurement", {"batch": batch, "measurement": m}, t_sim=float(i)))
+    return sink
+
+
+def test_each_slide_after_the_first_starts_a_new_part_and_the_last_one_is_closed(tmp_path):
+    from rerun_bindings import check_for_rrd_footer
+
+    schema = MeasurementSchema(fields={"x": FieldSpec("float")})
+    sink = _three_slides(RunInfo(tmp_path, "t", 0, schema))
+    parts = [tmp_path / name for name in ("run.rrd", "run-2.rrd", "run-3.rrd")]
+    assert sink.paths == parts
+    # A part is finished when the next slide comes on: closed with its footer, mid-run.
+    assert [check_for_rrd_footer(str(p)) for p in parts] == [True, True, False]
+    sink.close()
+    assert check_for_rrd_footer(str(parts[2]))
+    for i, part in enumerate(parts):
+        rows = rows_by_entity(part)
+        assert rows[f"/slide/{i}/probe"] == 1
+        assert not any(f"/slide/{j}/" in e for e in rows for j in range(3) if j != i)
+    assert "/slide/0" in rows_by_entity(parts[1])  # slide 0 cleared where slide 1 comes on
+    # One recording id over the parts, so the viewer shows one recording; the layout (a
+    # blueprint) goes with the first part only.
+    ids = {(r.application_id, r.recording_id) for p in parts for r in RrdReader(p).recordings()}
+    assert ids == {("labflow", str(tmp_path.resolve()))}
+    assert [len(RrdReader(p).blueprints()) for p in parts] == [1, 0, 0]
+    # A session resumed afterwards goes on numbering after the campaign's parts.
+    RerunSink(RunInfo(tmp_path, "t", 0, schema)).close()
+    assert (tmp_path / "run-4.rrd").exists()
+
+
+def test_one_file_for_the_whole_run_when_parts_are_off(tmp_path):
+    schema = MeasurementSchema(fields={"x": FieldSpec("float")})
+    _three_slides(RunInfo(tmp_path, "t", 0, schema), part_per_slide=False).close()
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["run.rrd"]
+    rows = rows_by_entity(tmp_path / "run.rrd")
+    assert all(rows[f"/slide/{i}/probe"] == 1 for i in range(3))

@@ -216,6 +216,8 @@ class SimLab:
         self.truth.record("lab_close", clock.get().now())
         await asyncio.sleep(0)  # let the cancelled tasks finish
         if self._dir is not None:  # the links, and the truth unless it was kept elsewhere
+            if self.truth_dir is None:
+                self.truth.keep_in_memory()  # its file goes with the directory
             shutil.rmtree(self._dir, ignore_errors=True)
 
     async def __aenter__(self) -> SimLab:

@@ -91,20 +91,36 @@ def load_slide(truth_dir: str | Path) -> Slide:
 
 
 class TruthLog:
-    """Append-only event log: kept in memory, and flushed to ``events.jsonl`` when given a path.
+    """Append-only event log: written to ``events.jsonl`` when given a path, else kept in memory.
 
     The simulated devices record here what a real bench would never tell you: damage done to
-    a film, faults injected on a wire.
+    a film, faults injected on a wire. With a path the file is the log, read back on demand, so
+    a day-long campaign's tens of thousands of events do not stay in memory.
     """
 
     def __init__(self, path: str | Path | None = None) -> None:
-        self.events: list[dict[str, Any]] = []
         self.path = Path(path) if path else None
+        self._events: list[dict[str, Any]] = []
+
+    @property
+    def events(self) -> list[dict[str, Any]]:
+        """Every event so far, oldest first (as JSON gives it back, when written to a file)."""
+        if self.path is None:
+            return list(self._events)
+        if not self.path.exists():
+            return []
+        with self.path.open() as fh:
+            return [json.loads(line) for line in fh if line.strip()]
+
+    def keep_in_memory(self) -> None:
+        """Read the file back and keep the log in memory from now on (before it is deleted)."""
+        self._events, self.path = self.events, None
 
     def record(self, kind: str, t_sim: float, **data: Any) -> dict[str, Any]:
         event = {"kind": kind, "t_sim": t_sim, **data}
-        self.events.append(event)
         if self.path:
             with self.path.open("a") as fh:
                 fh.write(json.dumps(event) + "\n")
+        else:
+            self._events.append(event)
         return event

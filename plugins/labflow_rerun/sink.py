@@ -325,6 +325,7 @@ class RerunSink:
             # A long campaign must not keep every slide's films (their regions) alive.
             old = self.current
             self.films = {key: f for key, f in self.films.items() if key[0] != old}
+            self.trend = {key: v for key, v in self.trend.items() if key[0] != old}
         self.current = batch
         for draw, args in self.held.pop(batch, []):
             draw(batch, *args)

@@ -10,7 +10,6 @@ camera make the view slightly perspective; distortion is OpenCV's five-coefficie
 from __future__ import annotations
 
 import math
-from functools import cached_property
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -77,6 +76,9 @@ def _linear_weights(n: int, step: int, n_coarse: int) -> np.ndarray:
     out[np.arange(n), j] = 1.0 - f
     out[np.arange(n), j + 1] = f
     return out
+
+
+_SHARED_RAYS: dict[tuple, np.ndarray] = {}  # intrinsics -> pixel rays
 
 
 class CameraModel:
@@ -155,13 +157,25 @@ class CameraModel:
 
     # --- per-pixel rays (cached) ----------------------------------------------------------
 
-    @cached_property
+    @property
     def pixel_rays(self) -> np.ndarray:
-        """(H, W, 2) undistorted normalised coordinates of every pixel centre.
+        """(H, W, 2) undistorted normalised coordinates of every pixel centre (read-only).
 
-        Solved exactly on a grid every 8 pixels and bilinearly interpolated: the map is smooth
-        enough that the error stays far below 1e-3 px.
+        They depend on the intrinsics only, so cameras that share them (a campaign's camera,
+        slide after slide) share one array, built once (20 MB at the default 1400 x 900).
         """
+        key = (self.size, self.K.tobytes(), self.dist.tobytes())
+        rays = _SHARED_RAYS.get(key)
+        if rays is None:
+            rays = self._solve_pixel_rays()
+            rays.setflags(write=False)
+            _SHARED_RAYS.clear()  # one camera at a time in practice: keep the latest only
+            _SHARED_RAYS[key] = rays
+        return rays
+
+    def _solve_pixel_rays(self) -> np.ndarray:
+        """Solved exactly on a grid every 8 pixels and bilinearly interpolated: the map is
+        smooth enough that the error stays far below 1e-3 px."""
         w, h = self.size
         step = 8
         gu = np.arange(0, w + step, step, dtype=float)

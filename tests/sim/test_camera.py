@@ -61,6 +61,19 @@ def test_cached_pixel_rays_are_exact(camera):
     assert np.abs(cached - m.normalised(uv.astype(float))).max() * m.K[0, 0] < 1e-3
 
 
+def test_cameras_with_the_same_intrinsics_share_one_read_only_ray_map(camera):
+    """A campaign makes a camera per slide; the per-pixel rays are built once for all."""
+    m = camera.model
+    again = CameraModel(m.config, look_at=(70.0, 40.0), plane_z=m.plane_z + 0.2)
+    assert again.pixel_rays is m.pixel_rays  # another pose, the same lens
+    assert not m.pixel_rays.flags.writeable
+    other = CameraModel(m.config.model_copy(update={"focal_px": m.config.focal_px * 1.01}))
+    assert other.pixel_rays is not m.pixel_rays
+    uv = np.array([[700.0, 450.0], [10.0, 880.0]])
+    got = other.pixel_rays[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    assert np.abs(got - other.normalised(uv)).max() * other.K[0, 0] < 1e-3
+
+
 def test_frames_are_bgr_uint8_like_an_opencv_capture(camera):
     frame = camera.frame()
     assert frame.shape == (900, 1400, 3) and frame.dtype == np.uint8

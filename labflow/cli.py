@@ -157,20 +157,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cap_malloc_arenas() -> None:
-    """Two glibc heap arenas at most. glibc gives each allocating thread an arena of its own;
-    over a day-long campaign the worker threads (vision, analysis, instruments) then fragment
-    native memory and the peak RSS creeps up slide by slide (docs/benchmarks.md)."""
-    if sys.platform.startswith("linux") and "MALLOC_ARENA_MAX" not in os.environ:
+MALLOC_VARIABLES = ("MALLOC_ARENA_MAX", "MALLOC_MMAP_THRESHOLD_")
+
+
+def _tune_malloc() -> None:
+    """glibc's heap, set for a day-long campaign (docs/benchmarks.md, "Campaign throughput").
+
+    - Two arenas at most: glibc gives each allocating thread an arena of its own, and the
+      worker threads (vision, analysis, instruments) then fragment native memory.
+    - Blocks of 1 MiB and more always mapped on their own: by default glibc raises that
+      threshold after each large free, up to 32 MiB, so slide-sized arrays come from the heap
+      instead, and the holes they leave keep the resident memory high and jumping.
+
+    Left alone when either glibc variable is set (the user tuned it, or a benchmark compares).
+    """
+    if sys.platform.startswith("linux") and not any(v in os.environ for v in MALLOC_VARIABLES):
         import contextlib
         import ctypes
 
         with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL("libc.so.6").mallopt(-8, 2)  # -8: M_ARENA_MAX
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt(-8, 2)  # M_ARENA_MAX
+            libc.mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no dynamic raising)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    _cap_malloc_arenas()
+    _tune_malloc()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

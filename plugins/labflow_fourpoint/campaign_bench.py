@@ -56,6 +56,7 @@ class CampaignRun:
     peak_100_mb: float
     state: str
     deciles_mb: list[float]  # peak RSS when 10 %, 20 %, ... 100 % of the measurements were in
+    rss_deciles_mb: list[float]  # resident memory right then (the peak is never below it)
 
 
 def run_campaign(recipe: Path, slides: int, out: Path, poll_s: float = 0.2,
@@ -88,11 +89,11 @@ def run_campaign(recipe: Path, slides: int, out: Path, poll_s: float = 0.2,
     t0 = time.perf_counter()
     child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                              env={**os.environ, **(env or {})})
-    samples: list[tuple[int, float]] = []  # (measurements stored, peak RSS so far in MB)
+    samples: list[tuple[int, float, float]] = []  # (measurements stored, peak RSS, RSS) in MB
     while child.poll() is None:
-        peak = _peak_rss_mb(child.pid)
-        if peak is not None:
-            samples.append((_stored(run_dir / DB_NAME), peak))
+        memory = _rss_mb(child.pid)
+        if memory is not None:
+            samples.append((_stored(run_dir / DB_NAME), *memory))
         time.sleep(poll_s)
     wall = time.perf_counter() - t0
     err = child.stderr.read() if child.stderr else ""
@@ -102,20 +103,23 @@ def run_campaign(recipe: Path, slides: int, out: Path, poll_s: float = 0.2,
                          f"{err.strip().splitlines()[-1] if err.strip() else 'no output'}")
     summary = json.loads(summary_path.read_text())
     total = summary["measurements"]
-    deciles = [next((p for n, p in samples if n >= k / 10 * total), math.nan)
-               for k in range(1, 11)]
-    at_end = max((p for _, p in samples), default=math.nan)
-    return CampaignRun(total, wall, summary["sim_s"], deciles[0], at_end, summary["state"],
-                       deciles)
+    tenths = [next((s for s in samples if s[0] >= k / 10 * total), (0, math.nan, math.nan))
+              for k in range(1, 11)]
+    at_end = max((s[1] for s in samples), default=math.nan)
+    return CampaignRun(total, wall, summary["sim_s"], tenths[0][1], at_end, summary["state"],
+                       [s[1] for s in tenths], [s[2] for s in tenths])
 
 
-def _peak_rss_mb(pid: int) -> float | None:
+def _rss_mb(pid: int) -> tuple[float, float] | None:
+    """The process's peak resident memory so far and its resident memory now, in MB."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return None
-    m = re.search(r"VmHWM:\s+(\d+) kB", status)
-    return int(m.group(1)) / 1024 if m else None
+    peak, now = (re.search(rf"{key}:\s+(\d+) kB", status) for key in ("VmHWM", "VmRSS"))
+    if peak is None or now is None:
+        return None
+    return int(peak.group(1)) / 1024, int(now.group(1)) / 1024
 
 
 def _stored(db: Path) -> int:
@@ -138,9 +142,9 @@ class CampaignBench:
                             help="slides of the campaign recipe to run (0 skips; 29 is all)")
         parser.add_argument("--scale-films", type=int, default=3,
                             help="films for the two-time-scale check")
-        parser.add_argument("--arena-max", type=int, default=1,
-                            help="1: also run the campaign under glibc's default arenas "
-                            "(0: don't)")
+        parser.add_argument("--glibc-default", type=int, default=1,
+                            help="1: also run the campaign under glibc's default malloc "
+                            "settings, side by side (0: don't)")
         parser.add_argument("--soak-kills", type=int, default=0,
                             help="SIGKILLs in the long crash soak (0 skips it)")
         parser.add_argument("--soak-films", type=int, default=35, help="films in the soak")
@@ -152,8 +156,8 @@ class CampaignBench:
             raise UsageError("--slides must be between 0 and 29")
         if args.soak_kills < 0 or not 1 <= args.soak_films <= 35:
             raise UsageError("--soak-kills must be >= 0 and --soak-films between 1 and 35")
-        if args.arena_max < 0:
-            raise UsageError("--arena-max must be >= 0")
+        if args.glibc_default not in (0, 1):
+            raise UsageError("--glibc-default must be 0 or 1")
         procs = tp.procedures()
         targets = tp.contact_poses(args.seed, films=args.films)
         with tempfile.TemporaryDirectory() as tmp:
@@ -163,11 +167,11 @@ class CampaignBench:
             engine_ms = _engine_overhead(Path(tmp) / "engine")
             campaigns = {}
             if args.slides:
-                # labflow caps glibc's arenas at start-up (labflow.cli) unless the variable is
-                # set; 0 asks glibc for its own default (an arena per thread) for comparison.
-                campaigns["labflow (2 arenas)"] = run_campaign(
+                # labflow tunes glibc's malloc at start-up (labflow.cli) unless a glibc malloc
+                # variable is set; MALLOC_ARENA_MAX=0 is glibc's own default, for comparison.
+                campaigns["labflow's malloc settings"] = run_campaign(
                     CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign")
-            if args.slides and args.arena_max:
+            if args.slides and args.glibc_default:
                 campaigns["glibc default (MALLOC_ARENA_MAX=0)"] = run_campaign(
                     CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign-default",
                     env={"MALLOC_ARENA_MAX": "0"})
@@ -267,7 +271,7 @@ def _print_phases(results: dict[str, Result]) -> None:
 
 
 def _print_campaign(runs: dict[str, CampaignRun], slides: int) -> None:
-    """Side by side: labflow's capped arenas and glibc's default (an arena per thread)."""
+    """Side by side: labflow's malloc settings and glibc's defaults (labflow.cli)."""
     cs = list(runs.values())
     rows = [
         ("measurements", *(c.measurements for c in cs)), ("state", *(c.state for c in cs)),
@@ -284,3 +288,4 @@ def _print_campaign(runs: dict[str, CampaignRun], slides: int) -> None:
     for name, c in runs.items():
         print(f"peak RSS at 10 %, 20 %, ... 100 % ({name}), MB: "
               + " ".join(f"{m:.0f}" for m in c.deciles_mb))
+        print(f"RSS right then ({name}), MB: " + " ".join(f"{m:.0f}" for m in c.rss_deciles_mb))

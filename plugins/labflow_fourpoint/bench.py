@@ -18,23 +18,6 @@ import numpy as np
 
 from labflow.tables import format_table
 
-RECIPE = """
-name: bench-measure
-seed: {seed}
-clock: {{simulated: true}}
-devices:
-  lab: {{plugin: sim-lab, params: {{seed: {seed}, truth_maps: false}}}}
-  motion: {{plugin: marlin, params: {{port: "${{lab.marlin}}", surface_z_mm: 1.0}}}}
-  meter: {{plugin: keithley2400, params: {{resource: "${{lab.keithley}}", mode: {mode}}}}}
-  light: {{plugin: led-board, params: {{port: "${{lab.leds}}"}}}}
-effector: {{plugin: fourpoint, devices: {{motion: motion, meter: meter, light: light}}}}
-pipeline:
-  - stage: hand-poses
-    devices: {{lab: lab}}
-    params: {{poses: [{poses}]}}
-  - stage: measure
-"""
-
 PHASES = [
     ("move", "move"),
     ("touchdown (with contact check)", "touchdown"),
@@ -48,30 +31,31 @@ PHASES = [
 ]
 
 
-def _poses(contacts: int, seed: int) -> str:
+def _offsets(contacts: int, seed: int) -> list[tuple[str, float, float, float]]:
     """Two parallel contacts per film, 1.4 mm apart, on films where both are valid."""
     from labflow.geometry import DEFAULT_RULES, Pose, check_contacts
     from labflow_sim.slide import Slide
 
-    out: list[str] = []
+    out: list[tuple[str, float, float, float]] = []
     for film in Slide.generate(seed=seed).film_set().films:
         cx, cy = film.centroid
         offsets = [(-0.7, 0.0), (0.7, 10.0)]
         poses = [Pose(cx, cy + dy, yaw) for dy, yaw in offsets]
         if all(check_contacts(poses, film.region, DEFAULT_RULES)):
-            out += [f"{{film: {film.id}, dy_mm: {dy}, theta_deg: {yaw}}}" for dy, yaw in offsets]
+            out += [(film.id, 0.0, dy, yaw) for dy, yaw in offsets]
         if len(out) >= contacts:
             break
-    return ", ".join(out[:contacts])
+    return out[:contacts]
 
 
 def _run(mode: str, contacts: int, seed: int, out: Path) -> tuple[list[dict[str, float]], Any]:
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
+    from labflow_fourpoint.simrecipe import write_hand_poses_recipe
 
-    path = out / f"{mode}.yaml"
-    path.write_text(RECIPE.format(seed=seed, mode=mode, poses=_poses(contacts, seed)))
+    path = write_hand_poses_recipe(out / f"{mode}.yaml", "bench-measure",
+                                   _offsets(contacts, seed), seed=seed, mode=mode)
     clock = clocks.SimClock(math.inf)
     engine = Engine(compile_recipe(recipes.load_checked(path)), out / mode, clock)
     outcome = clock.run(engine.run)

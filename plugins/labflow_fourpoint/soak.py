@@ -19,47 +19,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-SOAK_RECIPE = """
-name: soak
-seed: {seed}
-clock: {{simulated: true, time_scale: {time_scale}}}
-devices:
-  lab: {{plugin: sim-lab, params: {{seed: {seed}, truth_maps: false, truth_dir: "{truth}"}}}}
-  motion: {{plugin: marlin, params: {{port: "${{lab.marlin}}", surface_z_mm: 1.0,
-                                      home_on_open: true}}}}
-  meter: {{plugin: keithley2400, params: {{resource: "${{lab.keithley}}", mode: buffered}}}}
-  light: {{plugin: led-board, params: {{port: "${{lab.leds}}"}}}}
-effector:
-  plugin: fourpoint
-  devices: {{motion: motion, meter: meter, light: light}}
-  params: {{v_start: -40, v_stop: 40, points: 40}}
-pipeline:
-  - stage: hand-poses
-    devices: {{lab: lab}}
-    params: {{poses: [{poses}]}}
-  - stage: measure
-"""
-
 Row = tuple[int, str, float | None]  # (row id, status, wall time of the commit)
 
 
 def write_recipe(path: Path, films: int, truth_dir: Path, seed: int = 0,
                  time_scale: float = 1000.0) -> set[tuple[str, int]]:
     """A soak recipe on the first ``films`` films; returns the (film, index) of every pose."""
+    from labflow_fourpoint.simrecipe import (
+        SWEEP,
+        offsets_from_centroids,
+        write_hand_poses_recipe,
+    )
     from labflow_fourpoint.throughput import contact_poses
-    from labflow_sim.slide import Slide
 
-    centroids = {f.id: f.centroid for f in Slide.generate(seed=seed).film_set().films}
     targets = contact_poses(seed, films=films)
-    poses, expected, counts = [], set(), {}
-    for film, p in targets:
-        cx, cy = centroids[film]
-        poses.append(f"{{film: {film}, dx_mm: {p.x - cx:.6f}, dy_mm: {p.y - cy:.6f}, "
-                     f"theta_deg: {p.theta_deg:.4f}}}")
+    expected, counts = set(), {}
+    for film, _ in targets:
         counts[film] = counts.get(film, -1) + 1
         expected.add((film, counts[film]))
-    path.write_text(SOAK_RECIPE.format(seed=seed, time_scale=time_scale, truth=truth_dir,
-                                       poses=", ".join(poses)))
+    write_hand_poses_recipe(path, "soak", offsets_from_centroids(targets, seed), seed=seed,
+                            time_scale=time_scale, home_on_open=True, truth_dir=truth_dir,
+                            effector_params=SWEEP)
     return expected
 
 

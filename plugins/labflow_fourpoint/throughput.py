@@ -29,28 +29,6 @@ from labflow.geometry import DEFAULT_RULES, Pose, check_contacts
 
 R0_MM = 25.0  # the simulated head's pivot arm (labflow_sim.config.HeadConfig)
 
-RECIPE = """
-name: bench-campaign-{name}
-seed: {seed}
-clock: {{simulated: true}}
-devices:
-  lab: {{plugin: sim-lab, params: {{seed: {seed}, truth_maps: false}}}}
-  motion: {{plugin: marlin, params: {{port: "${{lab.marlin}}", surface_z_mm: 1.0,
-                                      home_on_open: true}}}}
-  meter: {{plugin: keithley2400, params: {{resource: "${{lab.keithley}}", mode: {sweep}}}}}
-  light: {{plugin: led-board, params: {{port: "${{lab.leds}}"}}}}
-effector:
-  plugin: fourpoint
-  devices: {{motion: motion, meter: meter, light: light}}
-  params: {{v_start: -40, v_stop: 40, points: 40, led_decay: {led_decay}}}
-pipeline:
-  - stage: hand-poses
-    devices: {{lab: lab}}
-    params: {{poses: [{poses}]}}
-  - stage: measure
-"""
-
-
 @dataclass(frozen=True)
 class Procedure:
     name: str
@@ -162,21 +140,16 @@ def run_procedure(proc: Procedure, targets: list[tuple[str, Pose]], seed: int, o
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
-    from labflow_sim.slide import Slide
+    from labflow_fourpoint.simrecipe import SWEEP, offsets_from_centroids, write_hand_poses_recipe
 
     if order is None:
         order, plan_s = plan(proc, targets)
-    centroids = {f.id: f.centroid for f in Slide.generate(seed=seed).film_set().films}
-    poses = []
-    for i in order:
-        film, p = targets[i]
-        cx, cy = centroids[film]
-        poses.append(f"{{film: {film}, dx_mm: {p.x - cx:.6f}, dy_mm: {p.y - cy:.6f}, "
-                     f"theta_deg: {p.theta_deg:.4f}}}")
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{proc.name}.yaml"
-    path.write_text(RECIPE.format(name=proc.name, seed=seed, sweep=proc.sweep,
-                                  led_decay=proc.led_decay, poses=", ".join(poses)))
+    path = write_hand_poses_recipe(
+        out / f"{proc.name}.yaml", f"bench-campaign-{proc.name}",
+        offsets_from_centroids([targets[i] for i in order], seed), seed=seed, mode=proc.sweep,
+        home_on_open=True,
+        effector_params={**SWEEP, "led_decay": proc.led_decay})
     clock = clocks.SimClock(time_scale)  # the recipe's clock section is not used here
     engine = Engine(compile_recipe(recipes.load_checked(path)), out / proc.name, clock)
     outcome = clock.run(engine.run)

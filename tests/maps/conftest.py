@@ -11,26 +11,7 @@ import pytest
 
 from labflow.geometry import DEFAULT_RULES, MaskRegion, PixelFrame, Pose, check_contacts
 from labflow.protocols import Film, Measurement
-
-RECIPE = """
-name: maps-small
-seed: 0
-clock: {{simulated: true, time_scale: 1000}}
-devices:
-  lab: {{plugin: sim-lab, params: {{seed: 0, truth_maps: false}}}}
-  motion: {{plugin: marlin, params: {{port: "${{lab.marlin}}", surface_z_mm: 1.0}}}}
-  meter: {{plugin: keithley2400, params: {{resource: "${{lab.keithley}}", mode: buffered}}}}
-  light: {{plugin: led-board, params: {{port: "${{lab.leds}}"}}}}
-effector:
-  plugin: fourpoint
-  devices: {{motion: motion, meter: meter, light: light}}
-  params: {{v_start: -40, v_stop: 40, points: 40}}
-pipeline:
-  - stage: hand-poses
-    devices: {{lab: lab}}
-    params: {{segmenter: sim-truth, poses: [{poses}]}}
-  - stage: measure
-"""
+from labflow_fourpoint.simrecipe import SWEEP, write_hand_poses_recipe
 
 
 def _disc_film(film_id: str = "F", radius_mm: float = 3.0, centre=(10.0, 20.0),
@@ -83,10 +64,10 @@ def _crossing_pose(film, region):
     return None
 
 
-def plan_small_run(seed: int = 0) -> tuple[list[dict], str]:
+def plan_small_run(seed: int = 0) -> tuple[list[dict], list[tuple[str, float, float, float]]]:
     """Hand poses for six films of the seed's slide: one defect film with a contact straight
     through its defect, five clean films across the compositions, up to 3 contacts each.
-    Returns the poses (robot frame) and the recipe's pose list."""
+    Returns the poses (robot frame) and the recipe's offsets (film, dx, dy, theta)."""
     from labflow_maps.bench import spread_poses
     from labflow_sim.slide import Slide
 
@@ -118,11 +99,10 @@ def plan_small_run(seed: int = 0) -> tuple[list[dict], str]:
         planned += [{"film": f.id, "pose": p, "defect": f.defect is not None} for p in poses]
     assert planned and planned[0]["defect"], "no defect film a contact can cross"
     centres = {f.id: f.center for f in slide.films}
-    text = ", ".join(
-        f"{{film: {p['film']}, dx_mm: {p['pose'].x - centres[p['film']][0]:.4f}, "
-        f"dy_mm: {p['pose'].y - centres[p['film']][1]:.4f}, theta_deg: {p['pose'].theta_deg:.3f}}}"
-        for p in planned)
-    return planned, text
+    offsets = [(p["film"], round(p["pose"].x - centres[p["film"]][0], 4),
+                round(p["pose"].y - centres[p["film"]][1], 4), round(p["pose"].theta_deg, 3))
+               for p in planned]
+    return planned, offsets
 
 
 @pytest.fixture(scope="session")
@@ -130,8 +110,9 @@ def small_run(tmp_path_factory) -> tuple[Path, list[dict]]:
     """A real run on the simulated lab: 6 films, about 15 contacts (a few seconds)."""
     tmp = tmp_path_factory.mktemp("maps-run")
     planned, poses = plan_small_run()
-    recipe = tmp / "maps-small.yaml"
-    recipe.write_text(RECIPE.format(poses=poses))
+    recipe = write_hand_poses_recipe(
+        tmp / "maps-small.yaml", "maps-small", poses, time_scale=1000,
+        effector_params=SWEEP, segmenter="sim-truth")
     out = tmp / "run"
     proc = subprocess.run([sys.executable, "-m", "labflow", "run", str(recipe), "--out", str(out)],
                           capture_output=True, text=True, timeout=120)

@@ -6,7 +6,9 @@ every declared array plotted against one of them (``x_array``), on a timeline of
 values (e.g. ``voltage (mV)``), plus any ``differences`` (e.g. photocurrent = lit - dark). Each
 measurement also logs its ``value_field`` and, when ``trend_key`` names film metadata, a point
 of value against that metadata. Analysis events add each film's map under the slide, its
-analysed median on the trend, and the slide's trend line.
+analysed median on the trend, and the slide's trend line. Every series is named (film, contact,
+slide), and every plot names its axes with their units. The trend is a 2-D view set up as a
+plot, +Y up, so that it sits beside the curves whatever the active timeline.
 
 Timelines: ``measurement`` (index) and ``sim_time`` on everything but the curves, to scrub
 through the run. Rerun plots against the active timeline only, so the curve timeline is the
@@ -15,7 +17,8 @@ the curves and the trend together.
 
 The recording always goes to ``run.rrd``; ``viewer: web`` or ``native`` also streams it to a
 viewer child process (see :mod:`labflow_rerun.viewer`). A viewer that fails is detached with one
-warning and the recording goes on.
+warning and the recording goes on. At the end of the run, on a terminal, the viewer serves on
+until Ctrl-C (a web page whose server is gone shows an error); elsewhere it is stopped.
 
 A campaign's recording comes in parts: each slide after the first starts the next free
 ``run-N.rrd`` (as a resumed session does), all under one recording id, so the viewer shows them
@@ -59,6 +62,9 @@ SLIDE_OPACITY, MAP_OPACITY = 1.0, 0.99
 # The trend's axes differ in scale (composition 0..1 against decades of G_ph), so its marks are
 # sized in screen points (negative radii), not in scene units.
 TREND_POINT_R, TREND_MEDIAN_R, TREND_LINE_R = -2.0, -5.0, -1.5
+# The view fits what is drawn, so marks at the data's edge would be cut in half and their labels
+# run off: an invisible frame around the data, this much of its span wider, keeps them inside.
+TREND_MARGIN = 0.12
 FLUSH_S = 5.0  # a dead viewer must not hold up the end of a run
 
 
@@ -110,11 +116,26 @@ class RerunSink:
         self.viewer = self._start_viewer()
         unit = run.schema.arrays[self.x_array].unit if self.x_array else ""
         self.curve_timeline = _axis_name(self.x_array, unit) if self.x_array else None
-        trend = f"{self.value_field or 'value'} vs {p.trend_key}" if p.trend_key else "trend"
+        array_units = {name: spec.unit for name, spec in run.schema.arrays.items()}
+        curve_units = {name: array_units[name] for name in self.y_arrays}
+        curve_units |= {name: array_units.get(a, "") for name, (a, _b) in p.differences.items()}
+        value_spec = run.schema.fields.get(self.value_field) if self.value_field else None
+        value_unit = value_spec.unit if value_spec else ""
+        self.value_title = _titled(self.value_field or "value", value_unit)
+        trend_y = f"log10 {self.value_title}" if p.log_value else self.value_title
         self.blueprint = default_blueprint(
-            [*self.y_arrays, *p.differences], trend, self.curve_timeline
+            {name: _titled(name, u) for name, u in curve_units.items()},
+            (p.trend_key or "x", trend_y),
+            self.curve_timeline,
+            self.value_title,
         )
         self._set_sinks()
+        # the trend is a plot: +Y up (a 2-D view's default is image coordinates, +Y down)
+        self.rec.log("trend", rr.ViewCoordinates.for_2d(x="right", y="up"), static=True)
+        if self.value_field:
+            self.rec.log(
+                f"values/{self.value_field}", rr.SeriesLines(names=self.value_title), static=True
+            )
         if self.viewer is not None and self.viewer.url:
             print(f"labflow: web viewer at {self.viewer.url}", file=sys.stderr, flush=True)
         self.films: dict[tuple[str, str], Film] = {}
@@ -127,6 +148,8 @@ class RerunSink:
         self.held: dict[str, list[tuple[Any, tuple]]] = {}
         self.retired: set[str] = set()
         self.trend: dict[tuple[str, str], list[float]] = {}
+        self.drawn: dict[str, set[str]] = {}  # each slide's entities, to clear one by one
+        self.trend_box: tuple[float, float, float, float] | None = None  # x0, y0, x1, y1
 
     @property
     def path(self) -> Path:
@@ -192,8 +215,9 @@ class RerunSink:
         for film in films:
             outline = _outline(film)
             if outline is not None:
-                self.rec.log(
-                    f"slide/{batch}/films/{film.id}",
+                self._draw(
+                    batch,
+                    f"films/{film.id}",
                     self.rr.LineStrips2D([outline], labels=[film.id], radii=0.05),
                 )
 
@@ -227,8 +251,8 @@ class RerunSink:
         path = [[t.pose.x, t.pose.y] for t in targets]
         if start is not None:
             path.insert(0, [start.x, start.y])
-        self.rec.log(
-            f"slide/{batch}/path", rr.LineStrips2D([path], radii=0.03, colors=[(80, 140, 255, 200)])
+        self._draw(
+            batch, "path", rr.LineStrips2D([path], radii=0.03, colors=[(80, 140, 255, 200)])
         )
 
     def _on_measurement(self, batch: str, measurement: Measurement, **_: Any) -> None:
@@ -237,7 +261,7 @@ class RerunSink:
         self._bring_on(batch)
         self.count += 1
         self._contact(batch, m.film, m.pose_index, m.pose, m.status)
-        self.rec.log(f"slide/{batch}/probe", rr.Points2D([[m.pose.x, m.pose.y]], radii=0.3))
+        self._draw(batch, "probe", rr.Points2D([[m.pose.x, m.pose.y]], radii=0.3))
         self._curves(batch, m)
         value = m.fields.get(self.value_field) if self.value_field else None
         if m.valid and isinstance(value, int | float) and math.isfinite(value):
@@ -269,6 +293,7 @@ class RerunSink:
         if x is None or y is None:
             return
         label = f"{film}: {flag_reason or 'flagged'}" if flagged else film
+        self._frame_trend([(x, y)])
         self.rec.log(
             f"trend/{batch}/medians/{film}",
             self.rr.Points2D(
@@ -290,10 +315,15 @@ class RerunSink:
             return
         rho = trend.get("spearman")
         label = f"slide {batch}: Spearman {rho:.2f}" if rho is not None else f"slide {batch}"
+        self._frame_trend(line)
         self.rec.log(
             f"trend/{batch}/line",
-            self.rr.LineStrips2D(
-                [line], radii=TREND_LINE_R, colors=[(80, 140, 255, 255)], labels=[label]
+            self.rr.LineStrips2D(  # its label on hover: drawn, it would sit on a median's
+                [line],
+                radii=TREND_LINE_R,
+                colors=[(80, 140, 255, 255)],
+                labels=[label],
+                show_labels=False,
             ),
         )
 
@@ -320,7 +350,8 @@ class RerunSink:
             if self.p.part_per_slide:
                 self.rec.flush(timeout_sec=FLUSH_S)
                 self._start_part()
-            self.rec.log(f"slide/{self.current}", self.rr.Clear(recursive=True))
+            for path in sorted(self.drawn.pop(self.current, ())):
+                self.rec.log(path, self.rr.Clear(recursive=False))
             self.retired.add(self.current)
             # A long campaign must not keep every slide's films (their regions) alive.
             old = self.current
@@ -332,6 +363,12 @@ class RerunSink:
 
     # -- pieces --
 
+    def _draw(self, batch: str, name: str, archetype: Any) -> None:
+        """Log under ``slide/<batch>/``, remembering the entity for the slide's clear."""
+        path = f"slide/{batch}/{name}"
+        self.drawn.setdefault(batch, set()).add(path)
+        self.rec.log(path, archetype)
+
     def _slide_image(self, batch: str, image: Any) -> None:
         """A rectified image, placed in the robot frame by its pixel frame; once per batch."""
         if image is None or getattr(image, "frame", None) is None or batch in self.imaged:
@@ -342,16 +379,16 @@ class RerunSink:
             pixels = pixels[..., ::-1]  # cameras give BGR
         frame = image.frame
         ox, oy = (o - 0.5 * frame.mm_per_px for o in frame.origin)  # pixel (0,0)'s corner
-        path = f"slide/{batch}/image"
         transform = self.rr.Transform3D(translation=[ox, oy, 0], scale=frame.mm_per_px)
-        self.rec.log(path, transform)
+        self._draw(batch, "image", transform)
         picture = self.rr.Image(np.ascontiguousarray(pixels), opacity=SLIDE_OPACITY)
-        self.rec.log(path, picture)
+        self._draw(batch, "image", picture)
 
     def _contact(self, batch: str, film: str, index: int, pose: Any, state: str) -> None:
         a, b = pose.endpoints(self.contact_mm)
-        self.rec.log(
-            f"slide/{batch}/contacts/{film}/{index}",
+        self._draw(
+            batch,
+            f"contacts/{film}/{index}",
             self.rr.LineStrips2D(
                 [[a.tolist(), b.tolist()]],
                 radii=0.08,
@@ -374,8 +411,11 @@ class RerunSink:
             y = np.asarray(values, float)
             if y.shape != x.shape:
                 continue
+            path = f"curves/{name}/{batch}/{m.film}/{m.pose_index}"
+            series = f"{m.film}/{m.pose_index} slide {batch}"  # the legend's entry
+            self.rec.log(path, self.rr.SeriesLines(names=series), static=True)
             self.rec.send_columns(
-                f"curves/{name}/{batch}/{m.film}/{m.pose_index}",
+                path,
                 indexes=[self.rr.TimeColumn(self.curve_timeline, sequence=steps)],
                 columns=self.rr.Scalars.columns(scalars=y),
             )
@@ -404,6 +444,7 @@ class RerunSink:
             return
         values = self.trend.setdefault((batch, film_id), [])
         values.append(y)
+        self._frame_trend([(x, y)])
         self.rec.log(
             f"trend/{batch}/points/{film_id}",
             self.rr.Points2D([[x, v] for v in values], radii=TREND_POINT_R),
@@ -415,6 +456,19 @@ class RerunSink:
                 [[x, float(np.median(values))]], radii=TREND_MEDIAN_R, colors=[(0, 0, 0, 255)]
             ),
         )
+
+    def _frame_trend(self, points: Sequence[Sequence[float]]) -> None:
+        """Grow the trend's invisible frame to hold ``points`` with a margin all round."""
+        xs, ys = [p[0] for p in points], [p[1] for p in points]
+        box = self.trend_box or (xs[0], ys[0], xs[0], ys[0])
+        grown = (min(box[0], *xs), min(box[1], *ys), max(box[2], *xs), max(box[3], *ys))
+        if grown == self.trend_box:
+            return
+        self.trend_box = grown
+        x0, y0, x1, y1 = grown
+        dx, dy = (max(b - a, 1e-3) * TREND_MARGIN for a, b in ((x0, x1), (y0, y1)))
+        corners = [[x0 - dx, y0 - dy], [x1 + dx, y1 + dy]]
+        self.rec.log("trend/frame", self.rr.Points2D(corners, radii=0.0, colors=[(0, 0, 0, 0)]))
 
     def _map(self, batch: str, film: str, grid: dict, median: float) -> None:
         """The film's map as an image in the robot frame, coloured relative to its median."""
@@ -429,20 +483,26 @@ class RerunSink:
             hi = hi if hi > lo else lo + 1.0
         mm = float(grid["mm_per_px"])
         ox, oy = (float(o) - 0.5 * mm for o in grid["origin_mm"])  # pixel (0,0)'s corner
-        path = f"slide/{batch}/maps/{film}"
-        self.rec.log(path, self.rr.Transform3D(translation=[ox, oy, 0], scale=mm))
+        self._draw(batch, f"maps/{film}", self.rr.Transform3D(translation=[ox, oy, 0], scale=mm))
         rgba = colourise(values, lo, hi)
-        self.rec.log(path, self.rr.Image(rgba, opacity=MAP_OPACITY, draw_order=MAP_DRAW_ORDER))
+        picture = self.rr.Image(rgba, opacity=MAP_OPACITY, draw_order=MAP_DRAW_ORDER)
+        self._draw(batch, f"maps/{film}", picture)
 
     def close(self) -> None:
+        """Finish the recording. On a terminal a live viewer serves on (see docs/rerun.md)."""
         try:
             self.rec.flush(timeout_sec=FLUSH_S)
             self.rec.disconnect()
         finally:
-            if self.viewer is not None:
-                self.viewer.stop()
-                again = f"labflow view {self.run_dir}" + (" --web" if self.viewer.url else "")
-                print(f"labflow: viewer closed with the run; reopen: {again}", file=sys.stderr)
+            viewer = self.viewer
+            if viewer is not None:
+                again = f"labflow view {self.run_dir}" + (" --web" if viewer.url else "")
+                if viewer.alive() and viewers.on_terminal():
+                    # the viewer holds the whole recording: it serves on until Ctrl-C
+                    viewers.keep_until_exit(viewer, f"labflow: viewer closed; reopen: {again}")
+                else:
+                    viewer.stop()
+                    print(f"labflow: viewer closed with the run; reopen: {again}", file=sys.stderr)
 
 
 def _outline(film: Film) -> list[list[float]] | None:
@@ -465,6 +525,11 @@ def _outline(film: Film) -> list[list[float]] | None:
     c = max(contours, key=len)[:, 0, :].astype(float)
     mm = region.frame.to_mm(c)
     return np.vstack([mm, mm[:1]]).tolist()
+
+
+def _titled(name: str, unit: str) -> str:
+    """An axis title: ``g_ph_S (S)``, or the bare name for a quantity without a unit."""
+    return f"{name} ({unit})" if unit else name
 
 
 def _axis_name(array: str, unit: str) -> str:

@@ -4,6 +4,11 @@ Both run the ``rerun`` binary shipped in rerun-sdk (not the Python wrapper scrip
 put a second process between us and the viewer). Every child is bound to the loopback
 interface, started in its own process group, and reaped: by :meth:`ViewerProcess.stop`, at
 interpreter exit, and on Linux by the kernel if this process dies without either.
+
+A viewer may outlive the run it shows (:func:`keep_until_exit`): a web page whose server has gone
+shows "Data source failed", which must not be how a finished run looks. Such a viewer serves on
+once the program is done, until Ctrl-C (or, native, until its window is closed); only on a
+terminal, where someone can press Ctrl-C.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ NATIVE_SETTLE_S = 1.5  # a native viewer without a display exits just after it s
 STOP_S = 3.0
 
 _live: set[ViewerProcess] = set()
+_kept: dict[ViewerProcess, str] = {}  # viewers that serve on after their run: how to reopen it
 
 
 class ViewerError(Exception):
@@ -142,6 +148,7 @@ class ViewerProcess:
     def stop(self) -> None:
         """Terminate the child's process group; kill it if it lingers."""
         _live.discard(self)
+        _kept.pop(self, None)
         if self.alive():
             _signal_group(self.proc, signal.SIGTERM)
             try:
@@ -225,7 +232,44 @@ def _die_with_parent() -> None:
         _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
+def on_terminal() -> bool:
+    """Whether someone is at a terminal to press Ctrl-C: stdin and stdout are both a tty."""
+    streams = (sys.stdin, sys.stdout)
+    return all(s is not None and s.isatty() for s in streams)
+
+
+def keep_until_exit(viewer: ViewerProcess, reopen: str) -> None:
+    """Let ``viewer`` serve on after its run, until Ctrl-C once the program is done.
+
+    ``reopen`` is the line printed when it stops: how to see the recording again.
+    """
+    _kept[viewer] = reopen
+
+
 @atexit.register
 def _stop_all() -> None:
     for viewer in list(_live):
         viewer.stop()
+
+
+@atexit.register  # registered after _stop_all, so it runs first (atexit runs in reverse)
+def serve_kept_viewers() -> None:
+    """Keep the kept viewers until Ctrl-C (or until they exit), then stop them."""
+    kept = {v: line for v, line in _kept.items() if v.alive()}
+    if not kept:
+        return
+    for viewer in kept:
+        if viewer.url:
+            what = f"the web viewer at {viewer.url} still shows it; Ctrl-C stops it"
+        else:
+            what = "the native viewer still shows it; close it or press Ctrl-C"
+        print(f"labflow: the run is over; {what}", file=sys.stderr, flush=True)
+    try:
+        for viewer in kept:
+            viewer.proc.wait()
+    except KeyboardInterrupt:
+        print("", file=sys.stderr)
+    finally:
+        for viewer, reopen in kept.items():
+            viewer.stop()
+            print(reopen, file=sys.stderr, flush=True)

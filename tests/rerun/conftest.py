@@ -31,6 +31,33 @@ def _read(path: Path) -> dict[str, dict[str, list[Any]]]:
     return out
 
 
+def _clears(path: Path) -> dict[str, list[tuple[int | None, bool]]]:
+    """entity path -> (measurement index, recursive?) of each Clear logged there, in order."""
+    from rerun.chunk import RrdReader
+
+    from labflow_rerun.view import recordings
+
+    out: dict[str, list[tuple[int | None, bool]]] = {}
+    for part in recordings(path) if path.is_dir() else [path]:
+        for chunk in RrdReader(part).stream():
+            batch = chunk.to_record_batch()
+            if "Clear:is_recursive" not in batch.schema.names:
+                continue
+            flags = batch.column("Clear:is_recursive").to_pylist()
+            names = batch.schema.names
+            index = batch.column("measurement").to_pylist() if "measurement" in names else None
+            for row, flag in enumerate(flags):
+                if flag is not None:
+                    at = index[row] if index else None
+                    out.setdefault(chunk.entity_path, []).append((at, bool(flag[0])))
+    return out
+
+
+@pytest.fixture
+def read_clears() -> Callable[[Path], dict[str, list[tuple[int | None, bool]]]]:
+    return _clears
+
+
 @pytest.fixture
 def read_rrd() -> Callable[[Path], dict[str, dict[str, list[Any]]]]:
     return _read

@@ -142,7 +142,12 @@ def test_the_colour_map_runs_dark_to_bright_and_clips():
         colourise(np.zeros(2), 1.0, 1.0)
 
 
-def test_the_slide_view_shows_the_slide_being_measured_and_clears_the_last_one(probe_run, read_rrd):
+# rerun-sdk deprecates recursive clears (with a DeprecationWarning): a slide is cleared entity
+# by entity, and no warning is an error here
+@pytest.mark.filterwarnings("error::DeprecationWarning")
+def test_the_slide_view_shows_the_slide_being_measured_and_clears_the_last_one(
+    probe_run, read_rrd, read_clears
+):
     sink = sink_for(probe_run)
 
     def measure(batch: str, film: str, i: int) -> None:
@@ -166,16 +171,18 @@ def test_the_slide_view_shows_the_slide_being_measured_and_clears_the_last_one(p
     sink.handle(analysis("A1", 2e-7, 0.3, map=film_map()))  # late: not drawn over slide 1
     sink.close()
     rows = read_rrd(probe_run.run_dir)  # both parts: slide 1 went to run-2.rrd
-    clear = rows["/slide/0"]
-    assert clear["Clear:is_recursive"] == [[True]]
-    assert clear["measurement"] == [1]  # after measurement 1 of slide 0
+    # every entity of slide 0, once, flat, after measurement 1 of slide 0
+    drawn = ("films/A1", "contacts/A1/0", "contacts/A1/1", "path", "probe", "maps/A1")
+    assert read_clears(probe_run.run_dir) == {f"/slide/0/{e}": [(1, False)] for e in drawn}
     assert rows["/slide/1/films/A1"]["measurement"] == [1]  # drawn only once slide 1 is on
     assert len(rows["/slide/0/maps/A1"]["Image:buffer"]) == 1
     medians = rows["/trend/0/medians/A1"]["Points2D:positions"]
     assert [pytest.approx([0.3, math.log10(2e-7)])] in medians  # the trend still has it
 
 
-def test_a_planners_early_plan_for_the_next_slide_does_not_take_the_stage(probe_run, read_rrd):
+def test_a_planners_early_plan_for_the_next_slide_does_not_take_the_stage(
+    probe_run, read_rrd, read_clears
+):
     """In a campaign the plan stage plans slide 1 while slide 0 is still measured; only the
     measure stage's plan (or, with no measure stage, the planner's) brings a slide on."""
     sink = sink_for(probe_run)
@@ -198,19 +205,23 @@ def test_a_planners_early_plan_for_the_next_slide_does_not_take_the_stage(probe_
     sink.close()
     assert [p.name for p in sink.paths] == ["run.rrd", "run-2.rrd"]
     rows = read_rrd(probe_run.run_dir)
-    assert rows["/slide/0"]["measurement"] == [1]  # cleared once, after its second contact
-    assert "/slide/1" not in rows  # never cleared: it came on once and stayed
+    clears = read_clears(probe_run.run_dir)
+    drawn = ("contacts/A1/0", "contacts/A1/1", "path", "probe")
+    # cleared once, after its second contact; slide 1 never: it came on once and stayed
+    assert clears == {f"/slide/0/{e}": [(1, False)] for e in drawn}
     assert set(rows["/slide/1/path"]["measurement"]) == {1}  # drawn when it came on
 
 
-def test_with_no_measure_stage_each_planned_slide_takes_the_stage(probe_run, read_rrd):
+def test_with_no_measure_stage_each_planned_slide_takes_the_stage(
+    probe_run, read_rrd, read_clears
+):
     sink = sink_for(probe_run)
     for batch in "01":
         targets = [Target("A1", 0, Pose(2, 2, 10))]
         sink.handle(Event("plan", {"batch": batch, "targets": targets, "stage": "plan"}))
     sink.close()
     rows = read_rrd(probe_run.run_dir)
-    assert "/slide/0" in rows and "/slide/1/path" in rows
+    assert "/slide/0/path" in read_clears(probe_run.run_dir) and "/slide/1/path" in rows
 
 
 def test_the_rectified_image_is_the_slide_placed_by_its_frame_and_the_raw_one_is_not(

@@ -54,13 +54,14 @@ def test_a_demo_run_records_films_contacts_path_values_and_trend(tmp_path):
     assert len(contacts) == 36
     assert all(rows[p] == 2 for p in contacts)  # drawn planned, then redrawn measured
     assert rows["/slide/0/path"] == 1
-    assert rows["/values/reading"] == 36 and rows["/slide/0/probe"] == 36
+    assert rows["/values/reading"] == 1 + 36  # its series name (static), then 36 values
+    assert rows["/slide/0/probe"] == 36
     assert {f"/trend/0/medians/{f}" for f in films} <= set(rows)
 
 
-def test_curves_are_logged_against_the_x_array(tmp_path):
+def test_curves_are_logged_against_the_x_array_and_every_series_is_named(tmp_path, read_rrd):
     schema = MeasurementSchema(
-        fields={"slope": FieldSpec("float")},
+        fields={"slope": FieldSpec("float", "S")},
         arrays={"voltage": ArraySpec("V"), "current": ArraySpec("A")},
     )
     sink = RerunSink(RunInfo(tmp_path, "t", 0, schema), x_array="voltage")
@@ -77,10 +78,14 @@ def test_curves_are_logged_against_the_x_array(tmp_path):
         )
         sink.handle(Event("measurement", {"batch": "0", "measurement": m}, t_sim=float(i)))
     sink.close()
-    rows = rows_by_entity(tmp_path / "run.rrd")
+    rows = read_rrd(tmp_path / "run.rrd")
     for i in range(3):
-        assert rows[f"/curves/current/0/F1/{i}"] == 40
-    assert rows["/values/slope"] == 3
+        curve = rows[f"/curves/current/0/F1/{i}"]
+        assert len(curve["Scalars:scalars"]) == 40
+        # the legend names the film, contact and slide (not just the path's last part, "0")
+        assert curve["SeriesLines:names"] == [[f"F1/{i} slide 0"]]
+    assert len(rows["/values/slope"]["Scalars:scalars"]) == 3
+    assert rows["/values/slope"]["SeriesLines:names"] == [["slope (S)"]]
     assert "/curves/voltage/0/F1/0" not in rows  # the x array is the axis, not a curve
 
 
@@ -89,6 +94,15 @@ def test_a_resumed_run_writes_a_second_recording_beside_the_first(tmp_path):
     for _ in range(2):
         RerunSink(RunInfo(tmp_path, "t", 0, schema)).close()
     assert (tmp_path / "run.rrd").exists() and (tmp_path / "run-2.rrd").exists()
+
+
+def _components(path: Path, entity: str) -> set[str]:
+    return {
+        name
+        for chunk in RrdReader(path).stream()
+        if chunk.entity_path == entity
+        for name in chunk.to_record_batch().schema.names
+    }
 
 
 def _three_slides(run: RunInfo, **params) -> RerunSink:
@@ -114,8 +128,10 @@ def test_each_slide_after_the_first_starts_a_new_part_and_the_last_one_is_closed
     for i, part in enumerate(parts):
         rows = rows_by_entity(part)
         assert rows[f"/slide/{i}/probe"] == 1
-        assert not any(f"/slide/{j}/" in e for e in rows for j in range(3) if j != i)
-    assert "/slide/0" in rows_by_entity(parts[1])  # slide 0 cleared where slide 1 comes on
+        drawn = [e for e in rows if "Clear:is_recursive" not in _components(part, e)]
+        assert not any(f"/slide/{j}/" in e for e in drawn for j in range(3) if j != i)
+    # slide 0 cleared where slide 1 comes on
+    assert "Clear:is_recursive" in _components(parts[1], "/slide/0/probe")
     # One recording id over the parts, so the viewer shows one recording; the layout (a
     # blueprint) goes with the first part only.
     ids = {(r.application_id, r.recording_id) for p in parts for r in RrdReader(p).recordings()}
@@ -131,4 +147,46 @@ def test_one_file_for_the_whole_run_when_parts_are_off(tmp_path):
     _three_slides(RunInfo(tmp_path, "t", 0, schema), part_per_slide=False).close()
     assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["run.rrd"]
     rows = rows_by_entity(tmp_path / "run.rrd")
-    assert all(rows[f"/slide/{i}/probe"] == 1 for i in range(3))
+    # drawn once each; slides 0 and 1 cleared as the next comes on
+    assert [rows[f"/slide/{i}/probe"] for i in range(3)] == [2, 2, 1]
+
+
+def _blueprint_rows(path: Path) -> dict[str, dict[str, list]]:
+    """The layout sent with a recording: blueprint entity -> component -> values."""
+    reader = RrdReader(path)
+    out: dict[str, dict[str, list]] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            out.setdefault(chunk.entity_path, {})[name] = batch.column(name).to_pylist()
+    return out
+
+
+def test_every_plot_shows_its_units_and_the_trend_is_drawn_y_up(tmp_path, read_rrd):
+    schema = MeasurementSchema(
+        fields={"g_ph_S": FieldSpec("float", "S")},
+        arrays={"voltage": ArraySpec("V"), "i_dark": ArraySpec("A"), "i_light": ArraySpec("A")},
+    )
+    params = {"differences": {"i_photo": ("i_light", "i_dark")}, "trend_key": "composition"}
+    RerunSink(RunInfo(tmp_path, "t", 0, schema), x_array="voltage", **params).close()
+    views = _blueprint_rows(tmp_path / "run.rrd")
+    plots = {
+        v["ViewBlueprint:display_name"][0][0]
+        for v in views.values()
+        if v.get("ViewBlueprint:class_identifier") == [["TimeSeries"]]
+    }
+    assert plots == {
+        "i_dark (A) vs voltage (mV)",
+        "i_light (A) vs voltage (mV)",
+        "i_photo (A) vs voltage (mV)",
+        "g_ph_S (S) vs measurement",
+    }
+    rulers = {
+        (v["Rulers:name_x"][0][0], v["Rulers:name_y"][0][0])
+        for path, v in views.items()
+        if path.endswith("/Rulers")
+    }
+    assert rulers == {("x (mm)", "y (mm)"), ("composition", "log10 g_ph_S (S)")}
+    # the trend's space: +X right, +Y up (rerun's ViewDir: Up 1, Right 3), like a plot
+    xyz = read_rrd(tmp_path / "run.rrd")["/trend"]["ViewCoordinates:xyz"]
+    assert [row[0][:2] for row in xyz] == [[3, 1]]

@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
@@ -213,3 +214,60 @@ def test_labflow_run_viewer_web_prints_the_url_and_leaves_no_server_behind(tmp_p
     assert listen_addresses(web) == listen_addresses(grpc) == set()
     rows = read_rrd(run_dir / "run.rrd")
     assert sum(p.startswith("/slide/0/contacts/") for p in rows) == 12
+
+
+KEEP_SERVING = """
+import sys
+import time
+from labflow.protocols import FieldSpec, MeasurementSchema, RunInfo
+from labflow_rerun.sink import RerunSink
+
+schema = MeasurementSchema(fields={"x": FieldSpec("float")})
+RerunSink(RunInfo(sys.argv[1], "t", 0, schema), viewer="web", web_port=0).close()
+print("labflow: the run is done", flush=True)
+"""
+
+
+def _read_until(fd: int, text: str, timeout_s: float = 30.0) -> str:
+    """What a terminal shows, read until ``text`` appears (or the time is up)."""
+    import select
+
+    seen, deadline = "", time.monotonic() + timeout_s
+    while text not in seen and time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], 0.2)
+        if ready:
+            try:
+                seen += os.read(fd, 4096).decode(errors="replace")
+            except OSError:  # the other end closed
+                break
+    return seen
+
+
+@linux_only
+def test_on_a_terminal_the_web_viewer_serves_on_after_the_run_until_ctrl_c(tmp_path):
+    """The page must not fail when the run ends: the server stays until Ctrl-C, then goes."""
+    master, slave = os.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KEEP_SERVING, str(tmp_path)],
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "plugins")])},
+    )
+    os.close(slave)
+    try:
+        shown = _read_until(master, "Ctrl-C stops it")
+        assert "the run is done" in shown  # the program is through ...
+        assert "the run is over; the web viewer at" in shown, shown
+        web, grpc = ports_of(re.search(r"web viewer at (\S+) still", shown).group(1))
+        assert proc.poll() is None  # ... and still serving
+        assert listen_addresses(web) == listen_addresses(grpc) == {"127.0.0.1"}
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=15) == 0
+        assert f"reopen: labflow view {tmp_path} --web" in _read_until(master, "--web", 5)
+        assert listen_addresses(web) == listen_addresses(grpc) == set()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)

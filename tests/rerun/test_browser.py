@@ -3,7 +3,9 @@
 The recording holds a magenta slide image under a film whose map is mostly the colour map's
 brightest yellow, with a corner of NaN (no data) that must let the slide show through. The
 viewer's own interface uses neither colour: finding both in the screenshot shows our data was
-drawn, in order, and not just the viewer's panels.
+drawn, in order, and not just the viewer's panels. The slide's trend line (blue, in the trend
+view on the right) must rise left to right, as G_ph rises with composition. When the run ends
+the page must not change: no "Data source failed" toast, the recording still shown.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pytest
 
 from labflow.geometry import PixelFrame, PolygonRegion, Pose
 from labflow.protocols import Event, Film, Image, Measurement, Target
+from labflow_rerun import viewer as viewers
 from labflow_rerun.sink import RerunSink
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -32,6 +35,9 @@ ARGS = [
 ]
 YELLOW = np.array([253, 231, 37])  # the top of the map's colour scale
 MAGENTA = np.array([255, 0, 255])
+BLUE = np.array([80, 140, 255])  # the trend line (and the slide's path, in the left column)
+TREND = [(0.1, 1e-8), (0.5, 1e-7), (0.9, 1e-6)]  # composition, median G_ph (S)
+AFTER_S = 8.0  # how long the page is watched after the run ends (the toast came within 2 s)
 DEADLINE_S = 45.0  # loading the viewer's wasm on a busy 2-core machine takes most of this
 
 pytestmark = pytest.mark.skipif(
@@ -61,13 +67,23 @@ def log_a_small_run(sink: RerunSink) -> None:
     grid = {"values": values, "origin_mm": (0.125, 0.125), "mm_per_px": 0.25}
     data = {"batch": "0", "film": "A1", "median": 1e-7, "metadata": film.metadata, "map": grid}
     sink.handle(Event("film_analysis", data, t_sim=3.0))
+    points = [[comp, g, f"B{i}"] for i, (comp, g) in enumerate(TREND)]
+    for comp, g, name in points:
+        data = {"batch": "0", "film": name, "median": g, "metadata": {"composition": comp}}
+        sink.handle(Event("film_analysis", data, t_sim=4.0))
+    trend = {"points": points, "spearman": 1.0}
+    sink.handle(Event("slide_analysis", {"batch": "0", "trend": trend}, t_sim=5.0))
     sink.rec.flush()
 
 
-def test_the_web_viewer_draws_a_live_recording_in_chromium(probe_run, tmp_path, capsys):
+def test_the_web_viewer_draws_a_live_recording_in_chromium(
+    probe_run, tmp_path, capsys, monkeypatch
+):
     from playwright.sync_api import sync_playwright
 
-    t0 = time.monotonic()
+    # as on a terminal: the viewer serves on after the run (until Ctrl-C, at exit)
+    monkeypatch.setattr(viewers, "on_terminal", lambda: True)
+    t0, ended = time.monotonic(), False
     sink = RerunSink(
         probe_run, viewer="web", web_port=0, x_array="voltage", trend_key="composition"
     )
@@ -89,17 +105,27 @@ def test_the_web_viewer_draws_a_live_recording_in_chromium(probe_run, tmp_path, 
                     page.screenshot(path=shot, clip=canvas.bounding_box())
                     pixels = _read_png(shot)
                     yellow, magenta = (_near(pixels, c) for c in (YELLOW, MAGENTA))
-                    drawn = yellow.sum() > 500 and magenta.sum() > 500
+                    line = _trend_line(pixels)
+                    drawn = yellow.sum() > 500 and magenta.sum() > 500 and len(line[0]) > 50
                     if drawn or time.monotonic() - t0 > DEADLINE_S:
                         break
                     time.sleep(1.0)
+                drawn_s = time.monotonic() - t0
+                sink.close()  # the run ends
+                ended = True
+                changed = []
+                end = time.monotonic() + AFTER_S
+                while time.monotonic() < end:
+                    time.sleep(1.0)
+                    page.screenshot(path=tmp_path / "after.png", clip=canvas.bounding_box())
+                    changed.append(_changed(pixels, _read_png(tmp_path / "after.png")))
             finally:
                 browser.close()
     finally:
-        sink.close()
-    print(
-        f"screenshot: {shot}; viewer loaded {loaded_s:.1f} s, drawn {time.monotonic() - t0:.1f} s"
-    )
+        if not ended:
+            sink.close()
+        sink.viewer.stop()  # kept after the run (the program's exit would wait for Ctrl-C)
+    print(f"screenshot: {shot}; viewer loaded {loaded_s:.1f} s, drawn {drawn_s:.1f} s")
     assert pixels.shape[0] >= 300 and pixels.shape[1] >= 500
     assert pixels[..., :3].astype(float).std() > 10  # not a blank canvas
     assert yellow.sum() > 500, "the film's map never appeared in the viewer"
@@ -108,6 +134,26 @@ def test_the_web_viewer_draws_a_live_recording_in_chromium(probe_run, tmp_path, 
     rows, cols = np.nonzero(yellow)
     corner = pixels[rows.max() - 5, cols.max() - 5]
     assert _near(corner[None, None], MAGENTA).all(), f"the map's NaN corner shows {corner}"
+    # the trend rises left to right: screen rows run down, so row falls as column grows
+    rows, cols = _trend_line(pixels)
+    assert len(rows) > 50, "the trend line never appeared"
+    assert np.polyfit(cols, rows, 1)[0] < -0.5, "the trend line does not rise left to right"
+    # after the run the page stays as it was: a toast would change about 5% of it
+    assert max(changed) < 0.01, f"the page changed when the run ended: {changed}"
+
+
+def _trend_line(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the trend line's blue in the right-hand column (the trend view)."""
+    right = pixels[:, pixels.shape[1] * 3 // 4 :]
+    rows, cols = np.nonzero(_near(right, BLUE))
+    return rows, cols
+
+
+def _changed(before: np.ndarray, after: np.ndarray) -> float:
+    """The fraction of pixels that differ visibly between two screenshots."""
+    if before.shape != after.shape:
+        return 1.0
+    return float((~_near(after, before.astype(int))).mean())
 
 
 def _near(pixels: np.ndarray, colour: np.ndarray) -> np.ndarray:

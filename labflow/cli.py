@@ -31,10 +31,11 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from labflow import recipe
+    from labflow import checks, recipe
 
     loaded = recipe.load_checked(args.recipe)
     r = loaded.recipe
+    checks.check_recipe(loaded)
     print(f"{args.recipe}: ok ({len(r.pipeline)} stages, {len(r.devices)} devices)")
     return 0
 
@@ -42,14 +43,18 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_schema(args: argparse.Namespace) -> int:
     from labflow.recipe import json_schema
 
-    print(json.dumps(json_schema(), indent=2))
+    print(json.dumps(json_schema(plugins=get_registry()), indent=2))
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from labflow import runner
+    from labflow import checks, recipe, runner, userfiles
 
     return runner.main(args)
+    # Everything that can be known before a device opens is checked before one does.
+    loaded = checks.check_recipe(recipe.load_checked(args.recipe))
+    if not args.dry_run and not args.resume:
+        userfiles.output_dir(args.out or loaded.recipe.output.dir, "run directory")
 
 
 def _cmd_export(args: argparse.Namespace) -> int:

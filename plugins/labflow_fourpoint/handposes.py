@@ -9,10 +9,11 @@ core contact check, so a deliberately bad pose comes out skipped with its reason
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from labflow.checks import PluginRef
 from labflow.geometry import Pose
 from labflow.protocols import FilmSet, Plan, Target
 
@@ -28,7 +29,8 @@ class HandPose(BaseModel):
 class HandPosesParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     poses: list[HandPose] = Field(min_length=1, description="contacts, in visiting order")
-    segmenter: str = Field("sim-truth", description="registered segmenter giving the films")
+    segmenter: Annotated[str, PluginRef("segmenter")] = Field(
+        "sim-truth", description="registered segmenter giving the films")
     start: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="x, y, yaw")
 
 

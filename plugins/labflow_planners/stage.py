@@ -13,11 +13,12 @@ import asyncio
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import Field, model_validator
 
+from labflow.checks import PluginRef
 from labflow.errors import UsageError
 from labflow.geometry import Pose
 from labflow.kinematics import AxisLimits, MotionModel, PivotArm
@@ -33,7 +34,8 @@ class PlanStage:
     """Orders each film set's contact poses into a path from the robot's position."""
 
     class Params(PlannerParams):
-        planner: str = Field(DEFAULT_PLANNER, description="registered planner")
+        planner: Annotated[str, PluginRef("planner")] = Field(
+            DEFAULT_PLANNER, description="registered planner")
         planner_params: dict[str, Any] = Field(default_factory=dict)
         metric: Metric = Field(DEFAULT_METRIC, description="plan on 'mm' or modelled 'time'")
         xy_speed: float = Field(_M.xy.speed, gt=0, description="mm/s, without a motion model")

@@ -11,14 +11,17 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from labflow.checks import PluginRef
 
 
 class PredictPosesParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    predictor: str = Field("sdcnn", description="a registered pose predictor")
+    predictor: Annotated[str, PluginRef("pose_predictor")] = Field(
+        "sdcnn", description="a registered pose predictor")
     k: int = Field(3, ge=1, le=50, description="contacts per film")
     options: dict[str, Any] = Field(
         default_factory=dict,

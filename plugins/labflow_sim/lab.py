@@ -62,6 +62,8 @@ class SimLab:
     # The imaging station and the bed are separate places: presenting the next slide waits for
     # the bed to take the last one, so the two must not share the device's lock.
     separately_guarded = ("present", "load")
+    # The keys of ``addresses`` once open, for `labflow check` to resolve ``${lab.key}``.
+    address_keys = ("marlin", "keithley", "leds", "profilometer", "camera", "truth")
 
     def __init__(self, config: SimConfig | None = None, truth_dir: str | Path | None = None,
                  truth_maps: bool = True, truth_camera: bool = False,
@@ -282,6 +284,7 @@ def make_lab(config: str | None = None, seed: int | None = None, truth_dir: str 
 
 
 make_lab.Params = LabParams  # type: ignore[attr-defined]
+make_lab.address_keys = SimLab.address_keys  # type: ignore[attr-defined]
 
 
 class CameraParams(BaseModel):

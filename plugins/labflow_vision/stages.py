@@ -10,10 +10,11 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from labflow.checks import PluginRef
 from labflow.protocols import FilmSet, Image
 
 Emit = Callable[[Any], Awaitable[None]]
@@ -118,7 +119,8 @@ class RectifyStage:
 
 class SegmentParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    segmenter: str = Field("classical", description="a registered segmenter")
+    segmenter: Annotated[str, PluginRef("segmenter")] = Field(
+        "classical", description="a registered segmenter")
     segmenter_params: dict[str, Any] = Field(default_factory=dict)
     calibration: str | None = Field(
         None, description="for camera frames not rectified upstream (or 'simulated-bench')")

@@ -1,0 +1,161 @@
+"""Checking a loaded recipe against the installed plugins, before anything opens.
+
+:func:`labflow.recipe.check` validates names and each plugin's own ``Params``. What it cannot
+see without knowing how plugins refer to each other is checked here:
+
+- a param that names another plugin (a stage's ``predictor``, ``planner``, ``segmenter``...),
+  declared by the stage itself with :class:`PluginRef` on its ``Params`` field::
+
+      predictor: Annotated[str, PluginRef("pose_predictor")] = Field("sdcnn")
+
+- every ``${device.key}`` reference, against the address keys that the device's plugin
+  declares statically in ``address_keys`` (a device that publishes ``addresses`` once open,
+  such as the simulated lab, lists their keys there, so no device has to open to check; one
+  that declares none is left to the run, which finds its addresses only once it is open).
+
+Each problem is one :class:`~labflow.recipe.RecipeError` with the recipe's line and, where a
+known name is close, a "did you mean".
+"""
+
+from __future__ import annotations
+
+import typing
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, TypeGuard
+
+from pydantic import BaseModel
+
+from labflow.plugins import KINDS, Registry, UnknownPluginError, closest, get_registry
+from labflow.recipe import ADDRESS_REF, PLUGIN_KIND_KEY, LoadedRecipe
+
+Path = tuple[str | int, ...]
+
+
+@dataclass(frozen=True)
+class PluginRef:
+    """Marks a ``Params`` field whose value names a registered plugin of ``kind``."""
+
+    kind: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"PluginRef: unknown plugin kind '{self.kind}'")
+
+    def __get_pydantic_json_schema__(self, core_schema: Any, handler: Any) -> dict[str, Any]:
+        """Tag the field, so that ``labflow schema`` can list the registered names there."""
+        schema = dict(handler(core_schema))
+        schema[PLUGIN_KIND_KEY] = self.kind
+        return schema
+
+
+def check_recipe(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecipe:
+    """Raise the first plugin reference or address reference that does not resolve."""
+    registry = registry or get_registry()
+    for kind, name, params, path in _plugins_used(loaded):
+        params_model = getattr(registry.get(kind, name), "Params", None)
+        if _is_model(params_model):
+            _check_plugin_refs(loaded, registry, params_model, params, (*path, "params"))
+    _check_address_refs(loaded, registry)
+    return loaded
+
+
+def address_keys(factory: Any) -> tuple[str, ...] | None:
+    """The address keys a device plugin declares, or None if it publishes none."""
+    keys = getattr(factory, "address_keys", None)
+    return tuple(keys) if keys is not None else None
+
+
+# --- plugin names in params -------------------------------------------------------------------
+
+
+def _plugins_used(loaded: LoadedRecipe) -> Iterator[tuple[str, str, dict, Path]]:
+    """(kind, name, params, path) of every plugin the recipe names, in recipe order."""
+    r = loaded.recipe
+    for name, dev in r.devices.items():
+        yield "device", dev.plugin, dev.params, ("devices", name)
+    if r.effector:
+        yield "end_effector", r.effector.plugin, r.effector.params, ("effector",)
+    for i, stage in enumerate(r.pipeline):
+        yield "stage", stage.stage, stage.params, ("pipeline", i)
+    for i, sink in enumerate(r.stream.sinks):
+        yield "sink", sink.plugin, sink.params, ("stream", "sinks", i)
+    for i, spec in enumerate(r.analysis):
+        yield "analyser", spec.plugin, spec.params, ("analysis", i)
+
+
+def _check_plugin_refs(
+    loaded: LoadedRecipe, registry: Registry, model: type[BaseModel], params: Any, path: Path
+) -> None:
+    """Walk the params the recipe gives (defaults are the plugin's own concern)."""
+    if not isinstance(params, dict):
+        return
+    for field_name, info in model.model_fields.items():
+        key = info.alias or field_name
+        if key not in params:
+            continue
+        value, here = params[key], (*path, key)
+        ref = next((m for m in info.metadata if isinstance(m, PluginRef)), None)
+        if ref is not None:
+            for name, at in _leaves(value, here):
+                try:
+                    registry.get(ref.kind, name)
+                except UnknownPluginError as exc:
+                    raise loaded.error(at, str(exc)) from None
+            continue
+        for nested in _models_in(info.annotation):
+            if isinstance(value, list):
+                for i, item in enumerate(value):
+                    _check_plugin_refs(loaded, registry, nested, item, (*here, i))
+            else:
+                _check_plugin_refs(loaded, registry, nested, value, here)
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation may hold, through Optional, list and Annotated."""
+    if _is_model(annotation):
+        return [annotation]
+    return [m for arg in typing.get_args(annotation) for m in _models_in(arg)]
+
+
+def _is_model(value: Any) -> TypeGuard[type[BaseModel]]:
+    return isinstance(value, type) and issubclass(value, BaseModel)
+
+
+# --- ${device.key} ----------------------------------------------------------------------------
+
+
+def _check_address_refs(loaded: LoadedRecipe, registry: Registry) -> None:
+    devices = loaded.recipe.devices
+    for name, dev in devices.items():
+        for text, at in _leaves(dev.params, ("devices", name, "params")):
+            for match in ADDRESS_REF.finditer(text):
+                device, key = match.groups()
+                if device not in devices:
+                    continue  # recipe.check reports a reference to an undeclared device
+                plugin = devices[device].plugin
+                keys = address_keys(registry.get("device", plugin))
+                ref = match.group(0)
+                if keys is None:
+                    continue  # declares nothing: its addresses are known only once it is open
+                if key not in keys:
+                    hint = closest(key, keys)
+                    known = f"did you mean '{hint}'?" if hint else "it has " + ", ".join(keys)
+                    if not keys:
+                        known = "it publishes none"
+                    raise loaded.error(
+                        at, f"'{ref}': device '{device}' ({plugin}) has no address '{key}' "
+                        f"({known})"
+                    )
+
+
+def _leaves(value: Any, path: Path) -> Iterator[tuple[str, Path]]:
+    """Every string in nested params, with its path."""
+    if isinstance(value, str):
+        yield value, path
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from _leaves(v, (*path, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _leaves(v, (*path, i))

@@ -1,0 +1,148 @@
+"""`labflow check` resolves what only the installed plugins know: plugin names inside stage
+params, and ``${device.key}`` against the addresses a device plugin declares."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import pytest
+from pydantic import BaseModel, ConfigDict
+
+from labflow import checks, hookimpl
+from labflow import recipe as recipes
+from labflow.checks import PluginRef
+from labflow.cli import main
+from labflow.plugins import Registry, make_manager
+from labflow.recipe import RecipeError
+
+ROOT = Path(__file__).resolve().parents[2]
+PHOTO = (ROOT / "recipes" / "photoconductivity.yaml").read_text()
+
+
+def write(tmp_path: Path, text: str, name: str = "r.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def line_of(text: str, needle: str) -> int:
+    return next(i for i, line in enumerate(text.splitlines(), 1) if needle in line)
+
+
+def edited(old: str, new: str) -> str:
+    assert PHOTO.count(old) == 1, old
+    return PHOTO.replace(old, new)
+
+
+def check_error(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> str:
+    path = write(tmp_path, text)
+    assert main(["check", str(path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"labflow: {path}:"), err
+    return err
+
+
+def test_the_shipped_recipes_pass(capsys):
+    for path in sorted((ROOT / "recipes").glob("*.yaml")):
+        assert main(["check", str(path)]) == 0, capsys.readouterr().err
+
+
+def test_an_unknown_predictor_is_named_with_its_line_and_a_suggestion(tmp_path, capsys):
+    text = edited("{k: 3}", "{predictor: sdcnnn, k: 3}")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'sdcnnn')}:" in err
+    assert "pipeline[3].params.predictor" in err
+    assert "unknown pose predictor 'sdcnnn' (did you mean 'sdcnn'?)" in err
+
+
+def test_an_unknown_segmenter_of_the_hand_poses_stage_is_caught(tmp_path, capsys):
+    text = (ROOT / "recipes" / "probe-smoke.yaml").read_text()
+    assert "segmenter: sim-truth" in text
+    text = text.replace("segmenter: sim-truth", "segmenter: sim-trut")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'segmenter: sim-trut')}:" in err
+    assert "unknown segmenter 'sim-trut' (did you mean 'sim-truth'?)" in err
+
+
+def test_an_unknown_address_is_named_with_its_line_and_a_suggestion(tmp_path, capsys):
+    text = edited("${lab.camera}", "${lab.camra}")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'camra')}:" in err and "devices.camera.params.address" in err
+    assert "device 'lab' (sim-lab) has no address 'camra' (did you mean 'camera'?)" in err
+
+
+def test_an_address_nothing_is_close_to_lists_the_known_ones(tmp_path, capsys):
+    text = edited("${lab.leds}", "${lab.xyz}")
+    err = check_error(tmp_path, text, capsys)
+    assert "has no address 'xyz' (it has marlin, keithley, leds, profilometer" in err
+
+
+def test_the_declared_addresses_are_the_ones_an_open_lab_publishes(labflow_sim_lab):
+    factory = recipes.get_registry().get("device", "sim-lab")
+    assert set(checks.address_keys(factory) or ()) == set(labflow_sim_lab.addresses)
+
+
+def test_run_refuses_before_anything_opens(tmp_path, capsys):
+    text = edited("${lab.marlin}", "${lab.marlim}")
+    out = tmp_path / "run"
+    assert main(["run", str(write(tmp_path, text)), "--out", str(out)]) == 1
+    assert "did you mean 'marlin'?" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# --- a third-party stage declares its own plugin references ---------------------------------
+
+
+class Step(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    planner: Annotated[str, PluginRef("planner")]
+
+
+class RouteParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    steps: list[Step] = []
+    fallback: Annotated[str | None, PluginRef("planner")] = None
+
+
+class RouteStage:
+    Params = RouteParams
+
+    def __init__(self, **params: Any) -> None:
+        self.params = params
+
+
+class ThirdParty:
+    @hookimpl
+    def labflow_register_stages(self) -> dict:
+        return {"route": RouteStage}
+
+
+ROUTE = """
+name: route
+pipeline:
+  - stage: route
+    params:
+      fallback: nearest
+      steps:
+        - {planner: tsp}
+        - {planner: genetc}
+"""
+
+
+def test_a_third_party_stage_marks_its_own_fields():
+    registry = Registry(make_manager(extra=[ThirdParty()]))
+    loaded = recipes.check(recipes.parse(ROUTE, "route.yaml"), registry)
+    with pytest.raises(RecipeError) as info:
+        checks.check_recipe(loaded, registry)
+    assert str(info.value) == (
+        f"route.yaml:{line_of(ROUTE, 'genetc')}: pipeline[0].params.steps[1].planner: "
+        "unknown planner 'genetc' (did you mean 'genetic'?)"
+    )
+    fixed = recipes.check(recipes.parse(ROUTE.replace("genetc", "genetic")), registry)
+    assert checks.check_recipe(fixed, registry) is fixed
+
+
+def test_a_marker_must_name_a_plugin_kind():
+    with pytest.raises(ValueError, match="unknown plugin kind 'planer'"):
+        PluginRef("planer")

@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from labflow import __version__
 from labflow.errors import UsageError
@@ -34,8 +35,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     from labflow import checks, recipe
 
     loaded = recipe.load_checked(args.recipe)
-    r = loaded.recipe
     checks.check_recipe(loaded)
+    r = loaded.recipe
     print(f"{args.recipe}: ok ({len(r.pipeline)} stages, {len(r.devices)} devices)")
     return 0
 
@@ -50,11 +51,11 @@ def _cmd_schema(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from labflow import checks, recipe, runner, userfiles
 
-    return runner.main(args)
     # Everything that can be known before a device opens is checked before one does.
     loaded = checks.check_recipe(recipe.load_checked(args.recipe))
     if not args.dry_run and not args.resume:
         userfiles.output_dir(args.out or loaded.recipe.output.dir, "run directory")
+    return runner.main(args)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -84,7 +85,14 @@ def _cmd_new_plugin(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    bench = get_registry().get("benchmark", args.benchmark)
+    registry = get_registry()
+    if not args.benchmark:  # bare `labflow bench`: what there is to run
+        names = registry.names("benchmark")
+        rows = [(name, getattr(registry.get("benchmark", name), "help", "")) for name in names]
+        print(format_table(("benchmark", "what it measures"), rows))
+        print("run one with: labflow bench NAME (labflow bench NAME --help for its options)")
+        return 0
+    bench: Any = registry.get("benchmark", args.benchmark)  # a Command object, not a factory
     return int(bench.run(args) or 0)
 
 
@@ -146,16 +154,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     registry = get_registry()
     benches = registry.names("benchmark")
-    p = sub.add_parser("bench", help="run a benchmark and print a table")
+    p = sub.add_parser("bench", help="run a benchmark and print a table (bare: list them)")
+    p.set_defaults(func=_cmd_bench, benchmark=None)
     bench_sub = p.add_subparsers(dest="benchmark", metavar="NAME")
     for name in benches:
-        bench = registry.get("benchmark", name)
+        bench: Any = registry.get("benchmark", name)
         bp = bench_sub.add_parser(name, help=bench.help)
         bench.configure(bp)
         bp.set_defaults(func=_cmd_bench)
 
     for name in registry.names("command"):
-        command = registry.get("command", name)
+        command: Any = registry.get("command", name)
         cp = sub.add_parser(name, help=command.help)
         command.configure(cp)
         cp.set_defaults(func=lambda a, c=command: int(c.run(a) or 0))
@@ -186,15 +195,53 @@ def _tune_malloc() -> None:
             libc.mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no dynamic raising)
 
 
+def _unexpected(command: str | None, exc: Exception) -> str:
+    """One line for an error no check foresaw: what failed and why, never a class name."""
+    what = f"'labflow {command}'" if command else "labflow"
+    if isinstance(exc, OSError) and exc.strerror:
+        why = f"{exc.strerror}: '{exc.filename}'" if exc.filename else exc.strerror
+    else:
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else "no message"
+    return f"labflow: {what} failed: {why} (LABFLOW_DEBUG=1 shows the traceback)"
+
+
+def _close_pipe() -> int:
+    """stdout's reader went away (``labflow schema | head``): end quietly, as a pipe expects.
+
+    The Python docs' SIGPIPE note: point stdout at /dev/null so that the interpreter's own
+    flush at exit does not fail a second time.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is no file descriptor (e.g. captured)
+        pass
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     _tune_malloc()
     try:
+        try:
+            return _dispatch(argv)
+        finally:  # also after argparse's --help exits: a closed pipe shows here, not at exit
+            sys.stdout.flush()
+    except BrokenPipeError:
+        return _close_pipe()
+
+
+def _dispatch(argv: Sequence[str] | None) -> int:
+    command: str | None = None
+    try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        command = args.command
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
         return int(args.func(args) or 0)
+    except BrokenPipeError:
+        raise
     except (RecipeError, PluginError, UsageError) as exc:
         print(f"labflow: {exc}", file=sys.stderr)
         return 1
@@ -204,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # a last line of defence: one line, never a traceback
         if os.environ.get("LABFLOW_DEBUG"):
             raise
-        print(f"labflow: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(_unexpected(command, exc), file=sys.stderr)
         return 1
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +18,18 @@ def output_dir(path: str | Path, what: str) -> Path:
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UsageError(f"cannot create {what} '{p}': {exc.strerror}") from None
+        raise UsageError(f"cannot create {what} '{p}': {_why_not(p, exc)}") from None
     return p
+
+
+def _why_not(path: Path, exc: OSError) -> str:
+    """Why ``path`` cannot be made, named by the folder in the way where there is one."""
+    parent = next((a for a in path.absolute().parents if a.exists()), None)
+    if parent is not None and not parent.is_dir():
+        return f"'{parent}' is a file, not a folder"
+    if parent is not None and not os.access(parent, os.W_OK | os.X_OK):
+        return f"no permission to write in '{parent}'"
+    return exc.strerror or str(exc)
 
 
 def read_yaml(path: str | Path, what: str) -> tuple[Any, dict]:

@@ -311,7 +311,14 @@ class Store:
     # --- export -----------------------------------------------------------------------------
 
     def export_csv(self, out: str | Path) -> int:
-        """One row per measurement, with film metadata and the declared scalar fields."""
+        """One row per measurement, with film metadata and the declared scalar fields.
+
+        Then when it was committed: ``committed_utc`` (wall clock, ISO 8601 in UTC),
+        ``t_sim_s`` (simulated seconds into its session; empty on a real clock) and
+        ``session`` (1 for the first ``labflow run``, one more for each ``--resume``).
+        """
+        from datetime import UTC, datetime
+
         schema = self.schema()
         meta = {(f["batch"], f["id"]): f["metadata"] for f in self.films()}
         meta_keys = sorted({k for m in meta.values() for k in m})
@@ -319,16 +326,36 @@ class Store:
         header = ["batch", "film", "pose", "x_mm", "y_mm", "yaw_deg", "valid", "status", "reason"]
         header += [k for k in meta_keys if k not in header]
         header += [k for k in field_keys if k not in header]
+        times = ("committed_utc", "t_sim_s", "session")
+        header += [k for k in times if k not in header]
+        when = {mid: (t_wall, session) for mid, t_wall, session in
+                self.db.execute("SELECT id, t_wall, session FROM measurements")}
+        simulated = self._simulated()
         n = 0
         with open(out, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(header)
             for row in self.measurements():
                 film_meta = meta.get((row["batch"], row["film"]), {})
-                values = {**row, **film_meta, **row["fields"]}
+                t_wall, session = when[row["id"]]
+                committed = None if t_wall is None else (
+                    datetime.fromtimestamp(t_wall, UTC).isoformat(timespec="milliseconds")
+                    .replace("+00:00", "Z"))
+                stamps = {"committed_utc": committed, "session": session,
+                          "t_sim_s": row["t_sim"] if simulated else None}
+                values = {**row, **film_meta, **row["fields"], **stamps}
                 w.writerow([_cell(values.get(k, "")) for k in header])
                 n += 1
         return n
+
+    def _simulated(self) -> bool:
+        """Whether the run's recipe ran on a simulated clock (its text is kept in the store)."""
+        from labflow.recipe import RecipeError, parse
+
+        try:
+            return parse(self.meta("recipe_text") or "").recipe.clock.simulated
+        except RecipeError:
+            return False
 
     # --- internals --------------------------------------------------------------------------
 

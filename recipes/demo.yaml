@@ -1,5 +1,6 @@
 # A toy lab: no hardware, no simulator. It shows the engine and the store at work:
-# 40 films x 6 fixed contacts = 240 measurements, about 5 simulated minutes, ~15 s wall.
+# 40 films x 6 fixed contacts = 240 measurements in 512 simulated seconds (8.5 minutes), which
+# at time_scale 25 is about 22 s of wall time (--time-scale inf: a few seconds).
 name: demo
 description: Toy instrument at fixed poses on a 5 x 8 grid
 seed: 1

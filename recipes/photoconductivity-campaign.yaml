@@ -1,11 +1,13 @@
-# The paper's 24-hour campaign on the simulated lab: slide after slide (each a new seed, a new
-# experimental cycle) until about 3,000 measurements: 29 slides x 35 films x 3 poses plans 3,045
-# contacts, fewer where three do not fit on a film. Each slide is imaged at the camera station
-# while the one before it is still being measured, so vision, pose prediction and planning of
-# slide n+1 overlap the measurement of slide n; the load_slide stage exchanges the slides (here
-# the simulated lab, 30 s each; on a bench the operator-slides device or a slide-robot plugin)
-# only once the last pose of the previous slide is stored. The run is resumable like any other:
-# `labflow run recipes/photoconductivity-campaign.yaml --resume --out DIR`.
+# The paper's campaign (3,025 curves in 24 hours) on the simulated lab: slide after slide (each
+# a new seed, a new experimental cycle), 29 slides x 35 films x 3 poses, 3,045 contacts asked
+# for. Many simulated drops are too small for three contacts, so 1,975 are measured, in 52,900
+# simulated seconds (14.7 hours; docs/benchmarks.md, "The campaign recipe"). Each slide is
+# imaged at the camera station while the one before it is still being measured, so vision,
+# pose prediction and planning of slide n+1 overlap the measurement of slide n; the load_slide
+# stage exchanges the slides (here the simulated lab, 30 s each; on a bench the operator-slides
+# device or a slide-robot plugin) only once the last pose of the previous slide is stored. The
+# run is resumable like any other:
+# `labflow run recipes/photoconductivity-campaign.yaml --resume DIR`.
 name: photoconductivity-campaign
 description: 24-hour photoconductivity campaign, 29 slides of drop-cast MAPb(Br1-xIx)3 gradients (simulated)
 seed: 0

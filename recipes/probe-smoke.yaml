@@ -1,7 +1,8 @@
 # Four-point probe smoke test on the simulated lab: three hand-placed poses on three films
 # (low, middle and high iodide fraction), then one pose deliberately off its film, which must
 # come out skipped, never with a G_ph. Film outlines come from the simulator's truth
-# (segmenter `sim-truth`, simulation only) until vision lands.
+# (segmenter `sim-truth`, simulation only), not the camera: photoconductivity.yaml finds the
+# films with the camera and vision.
 name: probe-smoke
 description: fourpoint at hand-placed poses on the simulated lab
 seed: 0

@@ -1,7 +1,7 @@
 # Profilometry smoke test on the simulated lab: the thickness profile along the contact at the
 # same hand-placed poses as probe-smoke.yaml, plus the same deliberately off-film pose (it
 # must come out skipped). Film outlines come from the simulator's truth (`sim-truth`,
-# simulation only) until vision lands.
+# simulation only), not the camera: photoconductivity.yaml finds the films with vision.
 name: profilometry
 description: profilometer at hand-placed poses on the simulated lab
 seed: 0

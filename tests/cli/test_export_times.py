@@ -62,9 +62,8 @@ def test_rows_carry_commit_time_simulated_time_and_session(tmp_path):
         assert row["session"] == "1"
     sims = [float(r["t_sim_s"]) for r in rows]
     assert sims == sorted(sims) and sims[-1] > 10  # modelled time: 0.01 s reads, moves, ...
-    assert [datetime.fromisoformat(r["committed_utc"]) for r in rows] == sorted(
-        datetime.fromisoformat(r["committed_utc"]) for r in rows)
-    assert all(datetime.fromisoformat(r["committed_utc"]).tzinfo == UTC for r in rows[:1])
+    stamps = [datetime.fromisoformat(r["committed_utc"]) for r in rows]
+    assert stamps == sorted(stamps) and stamps[0].tzinfo == UTC
 
 
 def test_a_real_clock_run_has_no_simulated_time(tmp_path):

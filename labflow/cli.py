@@ -198,6 +198,8 @@ def _tune_malloc() -> None:
 def _unexpected(command: str | None, exc: Exception) -> str:
     """One line for an error no check foresaw: what failed and why, never a class name."""
     what = f"'labflow {command}'" if command else "labflow"
+    while isinstance(exc, ExceptionGroup) and exc.exceptions:  # the task that failed, not the group
+        exc = exc.exceptions[0]
     if isinstance(exc, OSError) and exc.strerror:
         why = f"{exc.strerror}: '{exc.filename}'" if exc.filename else exc.strerror
     else:

@@ -113,6 +113,16 @@ def test_an_unexpected_os_error_names_the_file(monkeypatch, capsys):
     assert "No such file or directory: '/nonexistent-labflow/x'" in err
 
 
+def test_an_error_from_a_task_group_says_what_the_task_said(monkeypatch, capsys):
+    def broken(args):
+        raise ExceptionGroup("unhandled errors in a TaskGroup", [RuntimeError("meter gone")])
+
+    monkeypatch.setattr(cli, "_cmd_plugins", broken)
+    monkeypatch.delenv("LABFLOW_DEBUG", raising=False)
+    assert main(["plugins"]) == 1
+    assert "'labflow plugins' failed: meter gone (" in capsys.readouterr().err
+
+
 def test_labflow_debug_shows_the_traceback(monkeypatch):
     def broken(args):
         raise ZeroDivisionError("float division by zero")

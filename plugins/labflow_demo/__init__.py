@@ -29,6 +29,6 @@ def labflow_register_stages() -> dict:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict:
-    from labflow_demo.bench import EngineBench
+    from labflow_demo.bench import benchmarks
 
-    return {"engine": EngineBench()}
+    return benchmarks()

@@ -40,7 +40,6 @@ def labflow_register_stages() -> dict[str, Any]:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict[str, Any]:
-    from labflow_fourpoint.bench import MeasureBench
-    from labflow_fourpoint.campaign_bench import CampaignBench
+    from labflow_fourpoint.bench import benchmarks
 
-    return {"measure": MeasureBench(), "campaign": CampaignBench()}
+    return benchmarks()

@@ -30,6 +30,6 @@ def labflow_register_commands() -> dict[str, Any]:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict[str, Any]:
-    from labflow_maps.bench import MapsBench
+    from labflow_maps.bench import benchmarks
 
-    return {"maps": MapsBench()}
+    return benchmarks()

@@ -51,6 +51,6 @@ def labflow_register_commands() -> dict[str, Any]:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict[str, Any]:
-    from labflow_planners.bench import PlannerBench
+    from labflow_planners.bench import benchmarks
 
-    return {"planners": PlannerBench()}
+    return benchmarks()

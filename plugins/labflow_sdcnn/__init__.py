@@ -57,9 +57,9 @@ def labflow_register_commands() -> dict[str, Any]:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict[str, Any]:
-    from .bench import PosesBenchmark
+    from .bench import benchmarks
 
-    return {"poses": PosesBenchmark()}
+    return benchmarks()
 
 
 @hookimpl

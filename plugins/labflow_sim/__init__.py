@@ -32,6 +32,6 @@ def labflow_register_commands() -> dict:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict:
-    from labflow_sim.bench import SimBenchmark, WireBenchmark
+    from labflow_sim.bench import benchmarks
 
-    return {"sim": SimBenchmark(), "sim-wire": WireBenchmark()}
+    return benchmarks()

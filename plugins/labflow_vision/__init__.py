@@ -47,6 +47,6 @@ def labflow_register_commands() -> dict:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict:
-    from labflow_vision.bench import VisionBenchmark
+    from labflow_vision.bench import benchmarks
 
-    return {"vision": VisionBenchmark()}
+    return benchmarks()

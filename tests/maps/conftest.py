@@ -11,7 +11,7 @@ import pytest
 
 from labflow.geometry import DEFAULT_RULES, MaskRegion, PixelFrame, Pose, check_contacts
 from labflow.protocols import Film, Measurement
-from labflow_fourpoint.simrecipe import SWEEP, write_hand_poses_recipe
+from labflow_fourpoint.bench.simrecipe import SWEEP, write_hand_poses_recipe
 
 
 def _disc_film(film_id: str = "F", radius_mm: float = 3.0, centre=(10.0, 20.0),
@@ -68,7 +68,7 @@ def plan_small_run(seed: int = 0) -> tuple[list[dict], list[tuple[str, float, fl
     """Hand poses for six films of the seed's slide: one defect film with a contact straight
     through its defect, five clean films across the compositions, up to 3 contacts each.
     Returns the poses (robot frame) and the recipe's offsets (film, dx, dy, theta)."""
-    from labflow_maps.bench import spread_poses
+    from labflow_maps.bench.flags import spread_poses
     from labflow_sim.slide import Slide
 
     slide = Slide.generate(seed=seed)

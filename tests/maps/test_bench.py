@@ -9,7 +9,8 @@ import pytest
 
 from labflow.errors import UsageError
 from labflow.geometry import DEFAULT_RULES, check_contacts
-from labflow_maps.bench import MapsBench, simulated_slide
+from labflow_maps.bench import MapsBench
+from labflow_maps.bench.flags import simulated_slide
 
 
 def test_simulated_contacts_are_valid_and_read_the_truth_along_their_line():

@@ -6,7 +6,7 @@ import numpy as np
 
 
 def test_sim_slide_masks_are_the_slides_films_at_the_crop_scale():
-    from labflow_sdcnn.bench import sim_slide_masks
+    from labflow_sdcnn.bench.poses import sim_slide_masks
     from labflow_sim.slide import Slide, SlideConfig
 
     masks = sim_slide_masks(7)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labflow_fourpoint import soak
+from labflow_fourpoint.bench import soak
 
 
 def test_sigkill_at_ten_random_moments_then_resume_measures_each_pose_once(tmp_path):

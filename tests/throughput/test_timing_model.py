@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from labflow.kinematics import MotionModel
-from labflow_fourpoint import throughput as tp
+from labflow_fourpoint.bench import throughput as tp
 from labflow_keithley.driver import KeithleyParams
 from labflow_leds.board import LedParams
 from labflow_marlin.driver import MarlinParams

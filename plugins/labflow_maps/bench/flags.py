@@ -91,52 +91,43 @@ def _pct(hits: int, n: int) -> str:
     return f"{pct:.1f}% ({hits}/{n})" if pct < 10 else f"{pct:.0f}% ({hits}/{n})"
 
 
-class MapsBench:
-    help = "non-uniformity flag on simulated slides: detection and false-alarm rates"
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench maps``: print the table."""
+    from labflow.errors import UsageError
+    from labflow.tables import format_table
+    from labflow_maps.analyser import FilmMaps
+    from labflow_maps.rates import flag_rates
 
-    def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--slides", type=int, default=20, help="simulated slides (35 films)")
-        parser.add_argument("--seed", type=int, default=1000, help="first slide's seed")
-        parser.add_argument("--k", type=int, default=3, help="contacts per film")
-        parser.add_argument("--noise", type=float, default=0.003,
-                            help="relative measurement noise (lognormal sigma)")
-
-    def run(self, args: argparse.Namespace) -> int:
-        from labflow.errors import UsageError
-        from labflow.tables import format_table
-        from labflow_maps.analyser import FilmMaps
-        from labflow_maps.rates import flag_rates
-
-        if args.slides < 1 or args.k < 1 or not 0 <= args.noise < 1:
-            raise UsageError("--slides and --k must be >= 1 and --noise in [0, 1)")
-        keys = ("defect", "detected", "crossed", "detected_crossed", "marked",
-                "detected_marked", "clean", "false_alarms")
-        totals = {name: dict.fromkeys(keys, 0) for name, _ in VARIANTS}
-        analysers = {name: FilmMaps(**params) for name, params in VARIANTS}
-        t_draw = t_analyse = 0.0
-        contacts = n_films = 0
-        for s in range(args.slides):
+    if args.slides < 1 or args.k < 1 or not 0 <= args.noise < 1:
+        raise UsageError("--slides and --k must be >= 1 and --noise in [0, 1)")
+    keys = ("defect", "detected", "crossed", "detected_crossed", "marked",
+            "detected_marked", "clean", "false_alarms")
+    totals = {name: dict.fromkeys(keys, 0) for name, _ in VARIANTS}
+    analysers = {name: FilmMaps(**params) for name, params in VARIANTS}
+    t_draw = t_analyse = 0.0
+    contacts = n_films = 0
+    for s in range(args.slides):
+        t0 = time.perf_counter()
+        slide, films, ms = simulated_slide(args.seed + s, args.k, args.noise)
+        t_draw += time.perf_counter() - t0
+        contacts += len(ms)
+        n_films += len(films)
+        for name, analyser in analysers.items():
             t0 = time.perf_counter()
-            slide, films, ms = simulated_slide(args.seed + s, args.k, args.noise)
-            t_draw += time.perf_counter() - t0
-            contacts += len(ms)
-            n_films += len(films)
-            for name, analyser in analysers.items():
-                t0 = time.perf_counter()
-                result = analyser.analyse(films, ms)
-                t_analyse += time.perf_counter() - t0
-                for key, n in flag_rates(result, slide)["counts"].items():
-                    totals[name][key] += n
-        rows = []
-        for name, t in totals.items():
-            rows.append((name, _pct(t["detected"], t["defect"]),
-                         _pct(t["detected_crossed"], t["crossed"]),
-                         _pct(t["detected_marked"], t["marked"]),
-                         _pct(t["false_alarms"], t["clean"])))
-        print(f"{args.slides} simulated slides (seeds {args.seed}..{args.seed + args.slides - 1}),"
-              f" {n_films} films, {contacts} contacts (k = {args.k}), noise {args.noise:g}")
-        print(f"drawing slides and contacts {t_draw:.1f} s; analysis (maps included) "
-              f"{1e3 * t_analyse / (args.slides * len(VARIANTS)):.0f} ms per slide")
-        print(format_table(("rule", "detected: all defect films", "crossed by a contact",
-                            "contact lost >= 25%", "false alarms: clean films"), rows))
-        return 0
+            result = analyser.analyse(films, ms)
+            t_analyse += time.perf_counter() - t0
+            for key, n in flag_rates(result, slide)["counts"].items():
+                totals[name][key] += n
+    rows = []
+    for name, t in totals.items():
+        rows.append((name, _pct(t["detected"], t["defect"]),
+                     _pct(t["detected_crossed"], t["crossed"]),
+                     _pct(t["detected_marked"], t["marked"]),
+                     _pct(t["false_alarms"], t["clean"])))
+    print(f"{args.slides} simulated slides (seeds {args.seed}..{args.seed + args.slides - 1}),"
+          f" {n_films} films, {contacts} contacts (k = {args.k}), noise {args.noise:g}")
+    print(f"drawing slides and contacts {t_draw:.1f} s; analysis (maps included) "
+          f"{1e3 * t_analyse / (args.slides * len(VARIANTS)):.0f} ms per slide")
+    print(format_table(("rule", "detected: all defect films", "crossed by a contact",
+                        "contact lost >= 25%", "false alarms: clean films"), rows))
+    return 0

@@ -45,37 +45,29 @@ output: {{synchronous: {sync}}}
 """
 
 
-class EngineBench:
-    help = "engine overhead per measurement, and store commit cost (NORMAL vs FULL)"
-
-    def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument(
-            "--measurements",
-            type=int,
-            default=2000,
-            help="measurements per timed run (a multiple of 100)",
-        )
-
-    def run(self, args: argparse.Namespace) -> int:
-        n = max(100, args.measurements // 100 * 100)
-        with tempfile.TemporaryDirectory() as tmp:
-            engine_s = _engine_run(Path(tmp) / "engine", n // 100, "normal")
-            bare_s = _bare_run(Path(tmp) / "bare", n)
-            normal_s = _commits(Path(tmp) / "normal", "normal", min(n, 1000))
-            full_s = _commits(Path(tmp) / "full", "full", min(n, 1000))
-        rows = [
-            ("engine, per measurement (commit included)", engine_s * 1e3, 1.0),
-            ("bare effector + commit loop", bare_s * 1e3, bare_s / engine_s),
-            ("engine overhead (difference)", (engine_s - bare_s) * 1e3, ""),
-            ("store commit, synchronous=NORMAL", normal_s * 1e3, 1.0),
-            ("store commit, synchronous=FULL", full_s * 1e3, full_s / normal_s),
-        ]
-        print(f"{n} measurements, zero-latency demo devices, real clock")
-        print(format_table(("what", "ms", "ratio"), rows))
-        return 0
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench engine``: print the table."""
+    n = max(100, args.measurements // 100 * 100)
+    with tempfile.TemporaryDirectory() as tmp:
+        engine_s = engine_run(Path(tmp) / "engine", n // 100, "normal")
+        bare_s = bare_run(Path(tmp) / "bare", n)
+        normal_s = _commits(Path(tmp) / "normal", "normal", min(n, 1000))
+        full_s = _commits(Path(tmp) / "full", "full", min(n, 1000))
+    rows = [
+        ("engine, per measurement (commit included)", engine_s * 1e3, 1.0),
+        ("bare effector + commit loop", bare_s * 1e3, bare_s / engine_s),
+        ("engine overhead (difference)", (engine_s - bare_s) * 1e3, ""),
+        ("store commit, synchronous=NORMAL", normal_s * 1e3, 1.0),
+        ("store commit, synchronous=FULL", full_s * 1e3, full_s / normal_s),
+    ]
+    print(f"{n} measurements, zero-latency demo devices, real clock")
+    print(format_table(("what", "ms", "ratio"), rows))
+    return 0
 
 
-def _engine_run(run_dir: Path, rows: int, sync: str) -> float:
+def engine_run(run_dir: Path, rows: int, sync: str) -> float:
+    """Seconds per measurement of the zero-latency demo recipe through the full engine:
+    ``rows`` x 10 films, 10 poses each, the store at ``synchronous=sync``, in ``run_dir``."""
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
         fh.write(ZERO_LATENCY.format(rows=rows, sync=sync))
     loaded = recipes.load_checked(fh.name)
@@ -87,7 +79,9 @@ def _engine_run(run_dir: Path, rows: int, sync: str) -> float:
     return elapsed / outcome.summary["measurements"]
 
 
-def _bare_run(run_dir: Path, n: int) -> float:
+def bare_run(run_dir: Path, n: int) -> float:
+    """Seconds per measurement of ``n`` bare effector calls, each committed to a store in
+    ``run_dir``: the same work as :func:`engine_run` with no engine around it."""
     store = Store(run_dir)
     devices = {
         "meter": DeviceGuard("meter", DemoMeter(latency_s=0)),

@@ -167,99 +167,86 @@ def _timing(frames: list[np.ndarray], cal: Any, seg: Any, repeats: int) -> list[
     ]
 
 
-class VisionBenchmark:
-    help = "segmentation, crops, layout and calibration against the simulator's truth"
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench vision``: print the tables."""
+    import cv2
 
-    def configure(self, p: argparse.ArgumentParser) -> None:
-        p.add_argument("--seeds", type=int, default=3, help="slides per layout (default 3)")
-        p.add_argument("--pair-seeds", type=int, default=24,
-                       help="calibration point-pair draws (default 24)")
-        p.add_argument("--views", type=int, default=12, help="checkerboard views (default 12)")
-        p.add_argument("--random-looks", type=int, default=2,
-                       help="random looks per slide, besides the default and a preset (2)")
-        p.add_argument("--sweep", type=int, default=20,
-                       help="further random looks of one dense 6x8 slide (default 20)")
-        p.add_argument("--repeats", type=int, default=3, help="timing repeats per frame")
+    from labflow.errors import UsageError
+    from labflow.tables import format_table
+    from labflow_sim.render import LOOKS, SimCamera, random_look
+    from labflow_sim.slide import Slide, SlideConfig
+    from labflow_vision.segment import ClassicalSegmenter
 
-    def run(self, args: argparse.Namespace) -> int:
-        import cv2
+    for name in ("seeds", "pair_seeds", "views", "repeats"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1")
+    if args.random_looks < 0 or args.sweep < 0:
+        raise UsageError("--random-looks and --sweep must be 0 or more")
+    cv2.setNumThreads(2)
+    t0 = time.perf_counter()
+    first = SimCamera(Slide.generate(SlideConfig(seed=0)))
+    cal, cal_rows, pooled = _calibrate(first.model, args.pair_seeds, args.views)
+    print(format_table(("pair seed", "held-out RMS mm", "held-out max mm",
+                        "held-out RMS vs true marks mm", "field RMS vs truth mm",
+                        "field max mm", "mesh", "plane model"), cal_rows))
+    loo = [r[1] for r in cal_rows]
+    print(f"held-out RMS pooled over {len(loo) * 15} held-out pairs: {pooled:.4f} mm "
+          f"(target <= {TARGETS['loo_rms_mm']}); per pair seed: median {np.median(loo):.4f}"
+          f" mm, worst {max(loo):.4f} mm; {args.views} board views, 15 pairs, "
+          "sigma 0.05 mm\n")
 
-        from labflow.errors import UsageError
-        from labflow.tables import format_table
-        from labflow_sim.render import LOOKS, SimCamera, random_look
-        from labflow_sim.slide import Slide, SlideConfig
-        from labflow_vision.segment import ClassicalSegmenter
-
-        for name in ("seeds", "pair_seeds", "views", "repeats"):
-            if getattr(args, name) < 1:
-                raise UsageError(f"--{name.replace('_', '-')} must be at least 1")
-        if args.random_looks < 0 or args.sweep < 0:
-            raise UsageError("--random-looks and --sweep must be 0 or more")
-        cv2.setNumThreads(2)
-        t0 = time.perf_counter()
-        first = SimCamera(Slide.generate(SlideConfig(seed=0)))
-        cal, cal_rows, pooled = _calibrate(first.model, args.pair_seeds, args.views)
-        print(format_table(("pair seed", "held-out RMS mm", "held-out max mm",
-                            "held-out RMS vs true marks mm", "field RMS vs truth mm",
-                            "field max mm", "mesh", "plane model"), cal_rows))
-        loo = [r[1] for r in cal_rows]
-        print(f"held-out RMS pooled over {len(loo) * 15} held-out pairs: {pooled:.4f} mm "
-              f"(target <= {TARGETS['loo_rms_mm']}); per pair seed: median {np.median(loo):.4f}"
-              f" mm, worst {max(loo):.4f} mm; {args.views} board views, 15 pairs, "
-              "sigma 0.05 mm\n")
-
-        seg = ClassicalSegmenter()
-        groups: dict[str, Tally] = {}
-        timing_frames = []
-        slides = 0
-        for lname, overrides in LAYOUTS.items():
-            for s in range(args.seeds):
-                seed = 1000 * (1 + list(LAYOUTS).index(lname)) + s
-                slide = Slide.generate(SlideConfig(seed=seed, **overrides))
-                layout = _layout(slide)
-                preset = PRESETS[slides % len(PRESETS)]
-                slides += 1
-                looks = [("default", LOOKS["default"]), (f"preset {preset}", LOOKS[preset])]
-                looks += [("random", random_look(np.random.default_rng([seed, 7, r])))
-                          for r in range(args.random_looks)]
-                for look_name, look in looks:
-                    camera = SimCamera(slide, look=look)
-                    frame = camera.frame(seed=seed + 17)
-                    if len(timing_frames) < 6:
-                        timing_frames.append(frame)
-                    tally = _frame_tally(slide, camera, frame, cal, seg, layout)
-                    for key in (f"layout {lname}", f"look {look_name}"):
-                        groups.setdefault(key, Tally()).add(tally)
-        total = Tally()
-        for key, tally in groups.items():
-            if key.startswith("layout"):
-                total.add(tally)
-        rows = [t.row(k) for k, t in groups.items()] + [total.row("all")]
-        if args.sweep:
-            dense = Slide.generate(SlideConfig(seed=77, rows=6, cols=8))
-            sweep = Tally()
-            for i in range(args.sweep):
-                camera = SimCamera(dense, look=random_look(np.random.default_rng([i, 99])))
-                sweep.add(_frame_tally(dense, camera, camera.frame(seed=i), cal, seg,
-                                       _layout(dense)))
-            rows.append(sweep.row(f"sweep: {args.sweep} random looks, 6x8"))
-        print(format_table(HEADER, rows))
-        iou = np.array(total.ious)
-        verdicts = [
-            ("median IoU", float(np.median(iou)), ">=", TARGETS["median_iou"]),
-            ("10th-percentile IoU", float(np.percentile(iou, 10)), ">=", TARGETS["p10_iou"]),
-            ("films found", total.found / max(total.films, 1), ">=", TARGETS["found"]),
-            ("spurious segments", total.spurious, "<=", TARGETS["spurious"]),
-            ("held-out RMS, mm, all pair draws pooled", pooled, "<=", TARGETS["loo_rms_mm"]),
-            ("held-out RMS, mm, worst single draw", max(loo), "<=", TARGETS["loo_rms_mm"]),
-        ]
-        timing = _timing(timing_frames, cal, seg, args.repeats)
-        verdicts.append(("seconds per frame", timing[0][1], "<=", TARGETS["seconds"]))
-        print()
-        print(format_table(("timing (2 threads)", "s"), timing))
-        print()
-        print(format_table(("figure", "measured", "target", "met"), [
-            (n, round(v, 4), f"{op} {t}", "yes" if (v >= t if op == ">=" else v <= t) else "NO")
-            for n, v, op, t in verdicts]))
-        print(f"\n{total.frames} frames, {total.films} films, {time.perf_counter() - t0:.0f} s")
-        return 0
+    seg = ClassicalSegmenter()
+    groups: dict[str, Tally] = {}
+    timing_frames = []
+    slides = 0
+    for lname, overrides in LAYOUTS.items():
+        for s in range(args.seeds):
+            seed = 1000 * (1 + list(LAYOUTS).index(lname)) + s
+            slide = Slide.generate(SlideConfig(seed=seed, **overrides))
+            layout = _layout(slide)
+            preset = PRESETS[slides % len(PRESETS)]
+            slides += 1
+            looks = [("default", LOOKS["default"]), (f"preset {preset}", LOOKS[preset])]
+            looks += [("random", random_look(np.random.default_rng([seed, 7, r])))
+                      for r in range(args.random_looks)]
+            for look_name, look in looks:
+                camera = SimCamera(slide, look=look)
+                frame = camera.frame(seed=seed + 17)
+                if len(timing_frames) < 6:
+                    timing_frames.append(frame)
+                tally = _frame_tally(slide, camera, frame, cal, seg, layout)
+                for key in (f"layout {lname}", f"look {look_name}"):
+                    groups.setdefault(key, Tally()).add(tally)
+    total = Tally()
+    for key, tally in groups.items():
+        if key.startswith("layout"):
+            total.add(tally)
+    rows = [t.row(k) for k, t in groups.items()] + [total.row("all")]
+    if args.sweep:
+        dense = Slide.generate(SlideConfig(seed=77, rows=6, cols=8))
+        sweep = Tally()
+        for i in range(args.sweep):
+            camera = SimCamera(dense, look=random_look(np.random.default_rng([i, 99])))
+            sweep.add(_frame_tally(dense, camera, camera.frame(seed=i), cal, seg,
+                                   _layout(dense)))
+        rows.append(sweep.row(f"sweep: {args.sweep} random looks, 6x8"))
+    print(format_table(HEADER, rows))
+    iou = np.array(total.ious)
+    verdicts = [
+        ("median IoU", float(np.median(iou)), ">=", TARGETS["median_iou"]),
+        ("10th-percentile IoU", float(np.percentile(iou, 10)), ">=", TARGETS["p10_iou"]),
+        ("films found", total.found / max(total.films, 1), ">=", TARGETS["found"]),
+        ("spurious segments", total.spurious, "<=", TARGETS["spurious"]),
+        ("held-out RMS, mm, all pair draws pooled", pooled, "<=", TARGETS["loo_rms_mm"]),
+        ("held-out RMS, mm, worst single draw", max(loo), "<=", TARGETS["loo_rms_mm"]),
+    ]
+    timing = _timing(timing_frames, cal, seg, args.repeats)
+    verdicts.append(("seconds per frame", timing[0][1], "<=", TARGETS["seconds"]))
+    print()
+    print(format_table(("timing (2 threads)", "s"), timing))
+    print()
+    print(format_table(("figure", "measured", "target", "met"), [
+        (n, round(v, 4), f"{op} {t}", "yes" if (v >= t if op == ">=" else v <= t) else "NO")
+        for n, v, op, t in verdicts]))
+    print(f"\n{total.frames} frames, {total.films} films, {time.perf_counter() - t0:.0f} s")
+    return 0

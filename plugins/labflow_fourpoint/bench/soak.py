@@ -25,12 +25,12 @@ Row = tuple[int, str, float | None]  # (row id, status, wall time of the commit)
 def write_recipe(path: Path, films: int, truth_dir: Path, seed: int = 0,
                  time_scale: float = 1000.0) -> set[tuple[str, int]]:
     """A soak recipe on the first ``films`` films; returns the (film, index) of every pose."""
-    from labflow_fourpoint.simrecipe import (
+    from labflow_fourpoint.bench.simrecipe import (
         SWEEP,
         offsets_from_centroids,
         write_hand_poses_recipe,
     )
-    from labflow_fourpoint.throughput import contact_poses
+    from labflow_fourpoint.bench.throughput import contact_poses
 
     targets = contact_poses(seed, films=films)
     expected, counts = set(), {}

@@ -31,11 +31,11 @@ import numpy as np
 
 from labflow.errors import UsageError
 from labflow.tables import format_table
-from labflow_fourpoint import throughput as tp
-from labflow_fourpoint.throughput import Procedure, Result
+from labflow_fourpoint.bench import throughput as tp
+from labflow_fourpoint.bench.throughput import Procedure, Result
 
 PAPER_PER_HOUR = 125.0  # the paper's reported rate
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+RECIPES = Path(__file__).resolve().parents[3] / "recipes"
 CAMPAIGN_RECIPE = RECIPES / "photoconductivity-campaign.yaml"
 PHASE_ROWS = [
     ("home (first contact only)", "home"), ("move", "move"),
@@ -132,70 +132,54 @@ def _stored(db: Path) -> int:
         return 0
 
 
-class CampaignBench:
-    help = "paper procedure vs labflow's (meas/h, physics vs overhead), campaign wall and memory"
-
-    def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--seed", type=int, default=0, help="simulated slide")
-        parser.add_argument("--films", type=int, default=35, help="films measured (1-35)")
-        parser.add_argument("--slides", type=int, default=3,
-                            help="slides of the campaign recipe to run (0 skips; 29 is all)")
-        parser.add_argument("--scale-films", type=int, default=3,
-                            help="films for the two-time-scale check")
-        parser.add_argument("--glibc-default", type=int, default=1,
-                            help="1: also run the campaign under glibc's default malloc "
-                            "settings, side by side (0: don't)")
-        parser.add_argument("--soak-kills", type=int, default=0,
-                            help="SIGKILLs in the long crash soak (0 skips it)")
-        parser.add_argument("--soak-films", type=int, default=35, help="films in the soak")
-
-    def run(self, args: argparse.Namespace) -> int:
-        if not 1 <= args.films <= 35 or not 1 <= args.scale_films <= 35:
-            raise UsageError("--films and --scale-films must be between 1 and 35")
-        if not 0 <= args.slides <= 29:
-            raise UsageError("--slides must be between 0 and 29")
-        if args.soak_kills < 0 or not 1 <= args.soak_films <= 35:
-            raise UsageError("--soak-kills must be >= 0 and --soak-films between 1 and 35")
-        if args.glibc_default not in (0, 1):
-            raise UsageError("--glibc-default must be 0 or 1")
-        procs = tp.procedures()
-        targets = tp.contact_poses(args.seed, films=args.films)
-        with tempfile.TemporaryDirectory() as tmp:
-            results = {name: tp.run_procedure(p, targets, args.seed, Path(tmp) / name)
-                       for name, p in procs.items()}
-            scales = _time_scales(procs["labflow"], args, Path(tmp) / "scales")
-            engine_ms = _engine_overhead(Path(tmp) / "engine")
-            campaigns = {}
-            if args.slides:
-                # labflow tunes glibc's malloc at start-up (labflow.cli) unless a glibc malloc
-                # variable is set; MALLOC_ARENA_MAX=0 is glibc's own default, for comparison.
-                campaigns["labflow's malloc settings"] = run_campaign(
-                    CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign")
-            if args.slides and args.glibc_default:
-                campaigns["glibc default (MALLOC_ARENA_MAX=0)"] = run_campaign(
-                    CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign-default",
-                    env={"MALLOC_ARENA_MAX": "0"})
-            soaked = _soak(args, Path(tmp) / "soak") if args.soak_kills else None
-        _print_throughput(results, args)
-        _print_phases(results)
-        a, b = scales
-        print(f"\nsimulated duration of the labflow procedure on {args.scale_films} films: "
-              f"{a[1]:.3f} s at time scale {a[0]:g}, {b[1]:.3f} s at {b[0]:g}: "
-              f"differ by {100 * abs(a[1] - b[1]) / b[1]:.3f} % (target < 1 %)")
-        print(f"\nengine overhead per measurement, zero-latency devices (1000 measurements): "
-              f"{engine_ms[0]:.3f} ms engine - {engine_ms[1]:.3f} ms bare loop = "
-              f"{engine_ms[0] - engine_ms[1]:.3f} ms")
-        if campaigns:
-            _print_campaign(campaigns, args.slides)
-        if soaked is not None:
-            print(f"\ncrash soak: {args.soak_kills} SIGKILLs at random moments, each followed by "
-                  f"--resume, on {args.soak_films} films")
-            print(format_table(("what", "value"), soaked))
-        return 0
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench campaign``: print the tables."""
+    if not 1 <= args.films <= 35 or not 1 <= args.scale_films <= 35:
+        raise UsageError("--films and --scale-films must be between 1 and 35")
+    if not 0 <= args.slides <= 29:
+        raise UsageError("--slides must be between 0 and 29")
+    if args.soak_kills < 0 or not 1 <= args.soak_films <= 35:
+        raise UsageError("--soak-kills must be >= 0 and --soak-films between 1 and 35")
+    if args.glibc_default not in (0, 1):
+        raise UsageError("--glibc-default must be 0 or 1")
+    procs = tp.procedures()
+    targets = tp.contact_poses(args.seed, films=args.films)
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {name: tp.run_procedure(p, targets, args.seed, Path(tmp) / name)
+                   for name, p in procs.items()}
+        scales = _time_scales(procs["labflow"], args, Path(tmp) / "scales")
+        engine_ms = _engine_overhead(Path(tmp) / "engine")
+        campaigns = {}
+        if args.slides:
+            # labflow tunes glibc's malloc at start-up (labflow.cli) unless a glibc malloc
+            # variable is set; MALLOC_ARENA_MAX=0 is glibc's own default, for comparison.
+            campaigns["labflow's malloc settings"] = run_campaign(
+                CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign")
+        if args.slides and args.glibc_default:
+            campaigns["glibc default (MALLOC_ARENA_MAX=0)"] = run_campaign(
+                CAMPAIGN_RECIPE, args.slides, Path(tmp) / "campaign-default",
+                env={"MALLOC_ARENA_MAX": "0"})
+        soaked = _soak(args, Path(tmp) / "soak") if args.soak_kills else None
+    _print_throughput(results, args)
+    _print_phases(results)
+    a, b = scales
+    print(f"\nsimulated duration of the labflow procedure on {args.scale_films} films: "
+          f"{a[1]:.3f} s at time scale {a[0]:g}, {b[1]:.3f} s at {b[0]:g}: "
+          f"differ by {100 * abs(a[1] - b[1]) / b[1]:.3f} % (target < 1 %)")
+    print(f"\nengine overhead per measurement, zero-latency devices (1000 measurements): "
+          f"{engine_ms[0]:.3f} ms engine - {engine_ms[1]:.3f} ms bare loop = "
+          f"{engine_ms[0] - engine_ms[1]:.3f} ms")
+    if campaigns:
+        _print_campaign(campaigns, args.slides)
+    if soaked is not None:
+        print(f"\ncrash soak: {args.soak_kills} SIGKILLs at random moments, each followed by "
+              f"--resume, on {args.soak_films} films")
+        print(format_table(("what", "value"), soaked))
+    return 0
 
 
 def _soak(args: argparse.Namespace, out: Path) -> list[tuple[str, object]]:
-    from labflow_fourpoint import soak
+    from labflow_fourpoint.bench import soak
 
     out.mkdir(parents=True)
     recipe = out / "soak.yaml"
@@ -230,9 +214,9 @@ def _time_scales(proc: Procedure, args: argparse.Namespace, out: Path
 
 
 def _engine_overhead(out: Path) -> tuple[float, float]:
-    from labflow_demo.bench import _bare_run, _engine_run
+    from labflow_demo.bench.engine import bare_run, engine_run
 
-    return 1e3 * _engine_run(out / "engine", 10, "normal"), 1e3 * _bare_run(out / "bare", 1000)
+    return 1e3 * engine_run(out / "engine", 10, "normal"), 1e3 * bare_run(out / "bare", 1000)
 
 
 def _print_throughput(results: dict[str, Result], args: argparse.Namespace) -> None:

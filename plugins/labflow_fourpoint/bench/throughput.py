@@ -140,7 +140,11 @@ def run_procedure(proc: Procedure, targets: list[tuple[str, Pose]], seed: int, o
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
-    from labflow_fourpoint.simrecipe import SWEEP, offsets_from_centroids, write_hand_poses_recipe
+    from labflow_fourpoint.bench.simrecipe import (
+        SWEEP,
+        offsets_from_centroids,
+        write_hand_poses_recipe,
+    )
 
     if order is None:
         order, plan_s = plan(proc, targets)

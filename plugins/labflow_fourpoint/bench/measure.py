@@ -52,7 +52,7 @@ def _run(mode: str, contacts: int, seed: int, out: Path) -> tuple[list[dict[str,
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
-    from labflow_fourpoint.simrecipe import write_hand_poses_recipe
+    from labflow_fourpoint.bench.simrecipe import write_hand_poses_recipe
 
     path = write_hand_poses_recipe(out / f"{mode}.yaml", "bench-measure",
                                    _offsets(contacts, seed), seed=seed, mode=mode)
@@ -62,42 +62,36 @@ def _run(mode: str, contacts: int, seed: int, out: Path) -> tuple[list[dict[str,
     return list(engine.effector.history), outcome
 
 
-class MeasureBench:
-    help = "time per contact: point-by-point vs buffered sweeps, by phase (simulated lab)"
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench measure``: print the table."""
+    from labflow.errors import UsageError
 
-    def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--contacts", type=int, default=8, help="contacts per mode (2-14)")
-        parser.add_argument("--seed", type=int, default=0, help="simulated slide")
-
-    def run(self, args: argparse.Namespace) -> int:
-        from labflow.errors import UsageError
-
-        if not 2 <= args.contacts <= 14:
-            raise UsageError("--contacts must be between 2 and 14")
-        means: dict[str, dict[str, float]] = {}
-        valid: dict[str, int] = {}
-        with tempfile.TemporaryDirectory() as tmp:
-            for mode in ("point", "buffered"):
-                history, outcome = _run(mode, args.contacts, args.seed, Path(tmp))
-                if outcome.error or not history:
-                    raise UsageError(f"bench measure ({mode}): {outcome.error or 'no contacts'}")
-                # The first contact also homes and travels from the origin: leave it out.
-                steady = history[1:] or history
-                means[mode] = {
-                    k: float(np.mean([h.get(k, 0.0) for h in steady])) for _, k in PHASES
-                }
-                valid[mode] = outcome.summary["valid"]
-        rows = []
-        for label, key in PHASES:
-            p, b = means["point"][key], means["buffered"][key]
-            rows.append((label, p, b, b / p if p > 0 else ""))
-        tp, tb = (sum(means[m].values()) for m in ("point", "buffered"))
-        rows.append(("total per contact", tp, tb, tb / tp))
-        rows.append(("contacts per hour", 3600 / tp, 3600 / tb, tp / tb))
-        print(
-            f"{args.contacts} contacts per mode (first left out), slide seed {args.seed}, "
-            "simulator default timing, modelled seconds; 40-point -40..40 V sweeps"
-        )
-        print(f"valid contacts: point {valid['point']}, buffered {valid['buffered']}")
-        print(format_table(("phase", "point-by-point s", "buffered s", "buffered/point"), rows))
-        return 0
+    if not 2 <= args.contacts <= 14:
+        raise UsageError("--contacts must be between 2 and 14")
+    means: dict[str, dict[str, float]] = {}
+    valid: dict[str, int] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("point", "buffered"):
+            history, outcome = _run(mode, args.contacts, args.seed, Path(tmp))
+            if outcome.error or not history:
+                raise UsageError(f"bench measure ({mode}): {outcome.error or 'no contacts'}")
+            # The first contact also homes and travels from the origin: leave it out.
+            steady = history[1:] or history
+            means[mode] = {
+                k: float(np.mean([h.get(k, 0.0) for h in steady])) for _, k in PHASES
+            }
+            valid[mode] = outcome.summary["valid"]
+    rows = []
+    for label, key in PHASES:
+        p, b = means["point"][key], means["buffered"][key]
+        rows.append((label, p, b, b / p if p > 0 else ""))
+    tp, tb = (sum(means[m].values()) for m in ("point", "buffered"))
+    rows.append(("total per contact", tp, tb, tb / tp))
+    rows.append(("contacts per hour", 3600 / tp, 3600 / tb, tp / tb))
+    print(
+        f"{args.contacts} contacts per mode (first left out), slide seed {args.seed}, "
+        "simulator default timing, modelled seconds; 40-point -40..40 V sweeps"
+    )
+    print(f"valid contacts: point {valid['point']}, buffered {valid['buffered']}")
+    print(format_table(("phase", "point-by-point s", "buffered s", "buffered/point"), rows))
+    return 0

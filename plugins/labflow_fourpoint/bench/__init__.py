@@ -1,0 +1,53 @@
+"""labflow_fourpoint's benchmarks, ``labflow bench measure`` and ``labflow bench campaign``
+(docs/benchmarks.md), and the code only they and the tests use.
+
+This entry holds each benchmark's name, help and arguments; the timed code imports only when
+a benchmark runs: ``measure`` and ``campaign`` (the two tables), ``throughput`` (the paper's
+procedure against labflow's under the timing model), ``soak`` (SIGKILL and ``--resume``),
+``simrecipe`` (the hand-placed-poses recipe on the simulated lab).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+class MeasureBench:
+    help = "time per contact: point-by-point vs buffered sweeps, by phase (simulated lab)"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--contacts", type=int, default=8, help="contacts per mode (2-14)")
+        parser.add_argument("--seed", type=int, default=0, help="simulated slide")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_fourpoint.bench.measure import run
+
+        return run(args)
+
+
+class CampaignBench:
+    help = "paper procedure vs labflow's (meas/h, physics vs overhead), campaign wall and memory"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--seed", type=int, default=0, help="simulated slide")
+        parser.add_argument("--films", type=int, default=35, help="films measured (1-35)")
+        parser.add_argument("--slides", type=int, default=3,
+                            help="slides of the campaign recipe to run (0 skips; 29 is all)")
+        parser.add_argument("--scale-films", type=int, default=3,
+                            help="films for the two-time-scale check")
+        parser.add_argument("--glibc-default", type=int, default=1,
+                            help="1: also run the campaign under glibc's default malloc "
+                            "settings, side by side (0: don't)")
+        parser.add_argument("--soak-kills", type=int, default=0,
+                            help="SIGKILLs in the long crash soak (0 skips it)")
+        parser.add_argument("--soak-films", type=int, default=35, help="films in the soak")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_fourpoint.bench.campaign import run
+
+        return run(args)
+
+
+def benchmarks() -> dict[str, MeasureBench | CampaignBench]:
+    """Name -> benchmark, for ``labflow_register_benchmarks``."""
+    return {"measure": MeasureBench(), "campaign": CampaignBench()}

@@ -7,8 +7,9 @@ formation and looks), ``fixtures`` (checkerboards, point pairs), ``cli`` (``labf
 
 Part 2, the devices: ``wire`` (ptys with line faults), ``faults`` (the faults section),
 ``gantry`` (motion and contact), ``marlin`` (the G-code firmware), ``scpi`` and ``keithley``
-(the source meter over TCP), ``leds`` (the LED board), ``gauge`` (the profilometer), ``lab``
-(all of it as the ``sim-lab`` device) and ``serve`` (``labflow sim serve``).
+(the source meter over TCP: ``server``, ``commands``, ``physics``), ``leds`` (the LED board),
+``gauge`` (the profilometer), ``lab`` (all of it as the ``sim-lab`` device) and ``serve``
+(``labflow sim serve``). ``bench``: ``labflow bench sim`` and ``labflow bench sim-wire``.
 """
 
 from __future__ import annotations

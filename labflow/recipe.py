@@ -18,6 +18,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from labflow import yamlsafe
+from labflow.filmids import film_id
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
 
 
@@ -119,7 +120,7 @@ class LayoutSpec(_Model):
                 if (r, c) in gaps:
                     continue
                 meta = {k: _value_at(v, i, n) for k, v in self.metadata.items()}
-                out.append(FilmSpec(id=f"{chr(65 + r % 26)}{c + 1}", row=r, col=c, metadata=meta))
+                out.append(FilmSpec(id=film_id(r, c), row=r, col=c, metadata=meta))
         return out + list(self.films)
 
 
@@ -269,7 +270,28 @@ def parse(text: str | bytes, source: str = "<recipe>") -> LoadedRecipe:
         raise _from_validation(exc, Recipe, source, lines) from None
     if isinstance(text, bytes):
         text = text.decode("utf-8")
-    return LoadedRecipe(recipe, text, source, lines)
+    loaded = LoadedRecipe(recipe, text, source, lines)
+    _check_film_ids(loaded)
+    return loaded
+
+
+def _check_film_ids(loaded: LoadedRecipe) -> None:
+    """Refuse two films with one id: the store keys every measurement by film id."""
+    layout = loaded.recipe.layout
+    positions = layout.positions()
+    n_grid = len(positions) - len(layout.films)
+    seen: dict[str, str] = {}  # id -> where it was first given, in the user's words
+    for i, film in enumerate(positions):
+        path: tuple[str | int, ...] = (
+            ("layout", "grid") if i < n_grid else ("layout", "films", i - n_grid, "id")
+        )
+        if film.id in seen:
+            raise loaded.error(path, f"film id '{film.id}' is already used by {seen[film.id]}")
+        if i < n_grid:
+            seen[film.id] = f"the grid (row {film.row}, column {film.col})"
+        else:
+            line = loaded.line_of(*path)
+            seen[film.id] = f"layout.films[{i - n_grid}]" + (f" on line {line}" if line else "")
 
 
 def load(path: str | Path) -> LoadedRecipe:

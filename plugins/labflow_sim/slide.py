@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from labflow.filmids import film_id
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, point_segment_distance
 from labflow.protocols import FilmSet
 from labflow_sim.films import RANGES, FilmTruth, draw_film
@@ -34,7 +35,7 @@ class SlideConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = Field(0, description="random seed; the same seed gives the same slide")
-    rows: int = Field(5, ge=1, le=26, description="grid rows (ids A, B, ...)")
+    rows: int = Field(5, ge=1, le=99, description="grid rows (ids A, B, ..., Z, AA, ...)")
     cols: int = Field(7, ge=1, le=99, description="grid columns (ids 1, 2, ...)")
     pitch_mm: float = Field(10.0, ge=6.0, le=50.0, description="grid pitch")
     count: int | None = Field(None, ge=1, description="use only the first COUNT grid positions")
@@ -89,11 +90,6 @@ class Surface:
         k = target / float(zz.max() - zz.min())
         return Surface(float(z0), center, half, (raw.slope[0] * k, raw.slope[1] * k),
                        float(raw.bow * k), target)
-
-
-def film_id(row: int, col: int) -> str:
-    """The id of a grid position, as recipes name them: row letter, column number ("A1")."""
-    return f"{chr(65 + row)}{col + 1}"
 
 
 def _positions(cfg: SlideConfig) -> list[tuple[int, int]]:

@@ -169,3 +169,37 @@ def test_schema_command_prints_json_schema(capsys):
     assert main(["schema"]) == 0
     schema = json.loads(capsys.readouterr().out)
     assert "pipeline" in schema["properties"] and "devices" in schema["properties"]
+
+
+def test_rows_past_z_get_two_letters_and_a_big_grid_has_no_duplicate(tmp_path):
+    text = DEMO.replace("rows: 5, cols: 8", "rows: 40, cols: 50")
+    assert text != DEMO
+    ids = [f.id for f in recipe.load_checked(write(tmp_path, text)).recipe.layout.positions()]
+    assert len(ids) == len(set(ids)) == 2000
+    assert ids[25 * 50] == "Z1" and ids[26 * 50] == "AA1" and ids[-1] == "AN50"
+
+
+@pytest.mark.parametrize(
+    ("films", "film_id", "first"),
+    [
+        ("  films:\n    - {id: A1}\n", "A1", "the grid (row 0, column 0)"),
+        ("  films:\n    - {id: X9}\n    - {id: Q}\n    - {id: X9}\n", "X9",
+         "layout.films[0] on line"),
+    ],
+)
+def test_a_duplicate_film_id_is_refused_with_its_line(tmp_path, films, film_id, first):
+    text = DEMO.replace("layout:\n", "layout:\n" + films)
+    err = error_for(tmp_path, text)
+    assert f"film id '{film_id}' is already used by {first}" in err.message
+    last = max(i for i, line in enumerate(text.splitlines(), 1) if f"{{id: {film_id}}}" in line)
+    assert err.line == last and err.field == f"layout.films[{text.count('{id:') - 1}].id"
+
+
+@pytest.mark.parametrize(
+    ("row", "letters"), [(0, "A"), (25, "Z"), (26, "AA"), (27, "AB"), (51, "AZ"), (52, "BA"),
+                         (701, "ZZ"), (702, "AAA")],
+)
+def test_row_letters_run_as_spreadsheet_columns(row, letters):
+    from labflow.filmids import film_id, row_letters
+
+    assert row_letters(row) == letters and film_id(row, 4) == f"{letters}5"

@@ -23,6 +23,16 @@ def film_cells(slide: Slide, i: int) -> np.ndarray:
 # --- layout ---------------------------------------------------------------------------------
 
 
+def test_rows_past_z_are_named_as_a_recipe_names_them():
+    from labflow.recipe import GridSpec, LayoutSpec
+
+    s = Slide.generate(seed=0, rows=28, cols=1, resolution_mm=0.2)
+    grid = LayoutSpec(grid=GridSpec(rows=28, cols=1, pitch_mm=10.0))
+    assert [f.id for f in s.films] == [f.id for f in grid.positions()]
+    assert [f.id for f in s.films[-3:]] == ["Z1", "AA1", "AB1"]
+
+
+
 def test_default_layout_is_a_5_by_7_grid_at_10_mm(slide):
     assert len(slide.films) == 35
     assert [f.id for f in slide.films[:8]] == ["A1", "A2", "A3", "A4", "A5", "A6", "A7", "B1"]

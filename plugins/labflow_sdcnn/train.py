@@ -10,9 +10,11 @@ deterministic: the same seed and thread count give the same weights.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import datetime as dt
 import math
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -334,14 +336,45 @@ class _Bar:
             self.live.stop()
 
 
-def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[str, Any]:
+def machine() -> dict[str, str]:
+    """The CPU and torch a run used: bit-for-bit results hold only where these are the same
+    (oneDNN and the BLAS pick kernels, and so rounding, by the CPU's instruction set)."""
+    import platform
+
     import torch
 
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {"cpu": model, "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+            "torch": str(torch.__version__)}
+
+
+def source_commit() -> str | None:
+    """The git commit of the code that is training, ``+dirty`` with uncommitted changes;
+    None outside a git checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
+def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[str, Any]:
     return {
         "command": command,
+        "commit": source_commit(),
+        "machine": machine(),
         "config": asdict(config),
         "mix": TRAIN_MIX.name,
-    "objective": config.objective,
+        "objective": config.objective,
         "best_epoch": result.best_epoch,
         "epochs_run": len(result.history) - 1,
         "best_val_loss": result.best_val_loss,
@@ -349,7 +382,7 @@ def train_meta(config: TrainConfig, result: TrainResult, command: str) -> dict[s
         "minutes": result.seconds / 60,
         "stopped": result.stopped,
         "date": dt.date.today().isoformat(),
-        "torch": str(torch.__version__),  # TorchVersion would not load with weights_only
+        "torch": machine()["torch"],  # a str: TorchVersion would not load with weights_only
         "history": result.history,
     }
 

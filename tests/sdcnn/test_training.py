@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from labflow_sdcnn.params import TrainConfig
@@ -50,4 +51,44 @@ def test_the_train_command_writes_loadable_weights_with_its_command(tmp_path, ca
     assert code == 0 and "wrote" in capsys.readouterr().out
     net, meta = load_weights(out)
     assert meta["command"].startswith("labflow ") and "--images 24" in meta["command"]
+    # where and from what it was made: bit for bit holds only on the same CPU kind and code
+    assert meta["machine"]["cpu_capability"] and meta["machine"]["torch"] == torch.__version__
+    assert meta["commit"] is None or len(meta["commit"].split("+")[0]) == 40
     assert meta["config"]["widths"] == [4, 4, 8] or tuple(meta["config"]["widths"]) == (4, 4, 8)
+
+
+def test_one_short_epoch_reproduces_exactly_and_matches_the_recorded_fixture():
+    import json
+
+    import tiny_epoch
+
+    a, b = train(tiny_epoch.CONFIG), train(tiny_epoch.CONFIG)
+    sa, sb = a.net.state_dict(), b.net.state_dict()
+    assert all(torch.equal(sa[n], sb[n]) for n in sa)
+    assert tiny_epoch.losses(a) == tiny_epoch.losses(b)
+    recorded = json.loads(tiny_epoch.FIXTURE.read_text())
+    mine = tiny_epoch.record(a)
+    if mine["machine"] == recorded["machine"]:  # the same CPU kernels and torch: bit for bit
+        assert mine["losses"] == recorded["losses"]
+        assert mine["weights_sha256"] == recorded["weights_sha256"]
+    else:  # another CPU rounds differently (see docs/benchmarks.md); the run must still agree
+        for got, want in zip(mine["losses"], recorded["losses"], strict=True):
+            assert got[0] == want[0] and got[1:] == pytest.approx(want[1:], rel=1e-3)
+
+
+def test_the_shipped_weights_name_the_commit_and_command_that_made_them():
+    import hashlib
+    import json
+    from pathlib import Path
+
+    from labflow_sdcnn.network import load_weights
+
+    weights = Path(__file__).resolve().parents[2] / "plugins" / "labflow_sdcnn" / "weights"
+    provenance = json.loads((weights / "sdcnn.provenance.json").read_text())
+    shipped = weights / provenance["file"]
+    assert hashlib.sha256(shipped.read_bytes()).hexdigest() == provenance["sha256"]
+    _, meta = load_weights(shipped)
+    assert provenance["command"] == meta["command"]
+    assert len(provenance["commit"]) == 40
+    benchmarks = (weights.parents[2] / "docs" / "benchmarks.md").read_text()
+    assert provenance["commit"][:7] in benchmarks and "sdcnn.provenance.json" in benchmarks

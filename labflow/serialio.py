@@ -4,6 +4,13 @@ Shared by the small line-protocol boards (the LED board, the profilometer gauge)
 does not come in time, or a port that vanished (a USB disconnect), is recovered from a bounded
 number of times: the port is reopened by its path and the request sent again. Requests must
 therefore be idempotent (absolute settings and queries), which both protocols are.
+
+A board may be booting when its port opens: an Arduino Uno resets on open (and after a USB
+reconnect) and runs its bootloader for up to about 3 s, deaf to the line, before its sketch
+prints ``READY ...``. So for ``boot_s`` after each (re)connect, until the board says anything,
+an unanswered request is sent again without counting as a try, and a ``READY`` line is taken
+as the boot ending (the request goes again at once), never as a reply. A board that is not
+booting answers the first request, so waiting costs nothing there.
 """
 
 from __future__ import annotations
@@ -34,9 +41,11 @@ class SerialLine:
         retries: int = 2,
         reconnect_delay_s: float = 0.25,
         reconnect_attempts: int = 8,
+        boot_s: float = 3.0,
     ) -> None:
         self.port, self.name, self.baudrate = port, name, baudrate
-        self.timeout_s, self.retries = timeout_s, retries
+        self.timeout_s, self.retries, self.boot_s = timeout_s, retries, boot_s
+        self._boot_until: float | None = None  # clock time the boot wait ends; None: board up
         self.reconnect_delay_s, self.reconnect_attempts = reconnect_delay_s, reconnect_attempts
         self.reconnects = 0
         self.recovered = 0  # requests that needed a second try
@@ -56,6 +65,7 @@ class SerialLine:
         self._reader, self._writer = await serial_asyncio.open_serial_connection(
             url=self.port, baudrate=self.baudrate
         )
+        self._boot_until = clocks.get().now() + self.boot_s if self.boot_s > 0 else None
 
     async def close(self) -> None:
         writer, self._reader, self._writer = self._writer, None, None
@@ -102,9 +112,11 @@ class SerialLine:
         """
         wait = timeout_s or self.timeout_s
         last = "no answer"
-        for attempt in range(self.retries + 1):
+        attempt = 0
+        while attempt <= self.retries:
             if attempt:
                 self.recovered += 1
+            attempt += 1
             try:
                 if self._writer is None or self._writer.is_closing():
                     await self._reconnect()
@@ -112,12 +124,15 @@ class SerialLine:
                 assert self._writer is not None and self._reader is not None
                 self._writer.write(line.encode("ascii") + b"\n")
                 await self._writer.drain()
-                async with clocks.get().timeout(wait):
+                async with clocks.get().timeout(self._boot_wait(wait)):
                     raw = await self._reader.readline()
                 if not raw:
                     raise ConnectionError("port closed")
                 reply = raw.decode("ascii", "replace").strip()
             except TimeoutError:
+                if self._still_booting():
+                    attempt -= 1  # a booting board is deaf: this try does not count
+                    continue
                 last = f"no answer within {wait:g} s"
                 log.warning("%s: %s to %r; trying again", self.name, last, line)
                 continue
@@ -126,11 +141,36 @@ class SerialLine:
                 log.warning("%s: %s during %r; reconnecting", self.name, last, line)
                 await self._reconnect()
                 continue
+            if self._boot_until is not None:
+                self._boot_until = None  # the board speaks: its boot is over
+                if reply.upper().startswith("READY"):
+                    log.info("%s: %s is ready (%s)", self.name, self.port, reply)
+                    attempt -= 1  # what was sent before it went to the bootloader
+                    continue
             if accept is None or accept(reply):
                 return reply
             last = f"unexpected reply {reply!r}"
             log.warning("%s: %s to %r; trying again", self.name, last, line)
         raise LineError(f"{self.name}: {line!r}: {last} ({self.retries + 1} tries)")
+
+
+    def _boot_wait(self, wait: float) -> float:
+        """How long to wait for a reply: while booting, no later than the boot's end."""
+        if self._boot_until is None:
+            return wait
+        return max(min(wait, self._boot_until - clocks.get().now()), 0.0)
+
+    def _still_booting(self) -> bool:
+        """Whether the boot wait goes on; at its end, with not a word from the board, fail."""
+        if self._boot_until is None:
+            return False
+        if clocks.get().now() < self._boot_until:
+            return True
+        self._boot_until = None
+        raise LineError(
+            f"{self.name}: {self.port} said nothing within its {self.boot_s:g} s boot time "
+            "(boot_s): is the board powered and running its firmware?"
+        )
 
 
 def _why(exc: BaseException) -> str:

@@ -42,6 +42,8 @@ class LedParams(BaseModel):
     decay_s: float = Field(1.0, ge=0, description="dark after switching off, before a dark sweep")
     timeout_s: float = Field(1.0, gt=0, description="for each reply")
     retries: int = Field(2, ge=0, le=10, description="re-sends after a bad or missing reply")
+    boot_s: float = Field(3.0, ge=0, le=60, description="longest boot after the port opens or "
+                          "reconnects (an Uno resets then: about 2.5 s); 0: never booting")
 
 
 def duty(level: float) -> int:
@@ -59,9 +61,8 @@ class LedBoard:
 
     def __init__(self, port: str, **params: Any) -> None:
         self.p = LedParams(port=port, **params)
-        self.line = SerialLine(
-            self.p.port, "led-board", self.p.baudrate, self.p.timeout_s, self.p.retries
-        )
+        self.line = SerialLine(self.p.port, "led-board", self.p.baudrate, self.p.timeout_s,
+                               self.p.retries, boot_s=self.p.boot_s)
         self.line.on_reconnect = self._restore
         self.channels = 0
         self.firmware = ""

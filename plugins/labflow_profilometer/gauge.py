@@ -36,6 +36,8 @@ class GaugeParams(BaseModel):
     scan_speed_mm_s: float = Field(5.0, ge=0.01, le=20, description="stylus stroke speed")
     timeout_s: float = Field(1.0, gt=0, description="for a reply, beyond a scan's own time")
     retries: int = Field(2, ge=0, le=10)
+    boot_s: float = Field(3.0, ge=0, le=60, description="longest boot after the port opens or "
+                          "reconnects; 0: never booting")
 
 
 def reading(word: str) -> float:
@@ -53,9 +55,8 @@ class Gauge:
 
     def __init__(self, port: str, **params: Any) -> None:
         self.p = GaugeParams(port=port, **params)
-        self.line = SerialLine(
-            self.p.port, "profilometer-gauge", self.p.baudrate, self.p.timeout_s, self.p.retries
-        )
+        self.line = SerialLine(self.p.port, "profilometer-gauge", self.p.baudrate,
+                               self.p.timeout_s, self.p.retries, boot_s=self.p.boot_s)
         self.line.on_reconnect = self._apply_speed  # a reset gauge forgets its speed
         self.range_mm = self.stroke_mm = 0.0
         self.firmware = ""

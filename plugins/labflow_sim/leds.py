@@ -12,7 +12,10 @@ characters; one answer line per command::
                             | ERR 4 LINE TOO LONG
 
 At boot (power-up, or after a USB reconnect resets the board) every channel is off and the
-board prints ``READY LABFLOW-LEDS 1.0`` (a driver that flushes on open never sees it).
+board prints ``READY LABFLOW-LEDS 1.0``. With ``boot_s`` set, the boot takes that long in the
+lab's (simulated) time, as an Uno's bootloader does: lines sent meanwhile are lost, and READY
+comes at its end. The pty cannot see a port being opened, so the boot runs when the lab opens
+and at each replug, which is when a driver that opens at once meets it.
 
 The light on the sample follows the switched state with a first-order lag of ``tau_s``
 (rising and decaying alike); :class:`Illumination` gives its value at any instant, which the
@@ -22,6 +25,7 @@ source meter's photocurrent follows.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from typing import Any
 
@@ -44,6 +48,9 @@ class LedConfig(BaseModel):
     tau_s: float = Field(0.2, gt=0, description="time constant of the light's rise and decay")
     weights: list[float] | None = Field(
         None, description="each channel's share of full illumination (default: equal)")
+    boot_s: float = Field(0.0, ge=0, description="bootloader time at power-up and after a "
+                          "replug, deaf to the line, before READY (an Uno: up to about 3 s; "
+                          "inf: a board that never starts its sketch)")
 
     @model_validator(mode="after")
     def _weights_fit(self) -> LedConfig:
@@ -85,6 +92,7 @@ class LedBoard(LineDevice):
         self.light = Illumination(config.tau_s)
         self._failing: dict[int, tuple[Any, int]] = {}  # channel -> (fault, switch-ons left)
         self._logged: tuple | None = None
+        self._booting: asyncio.Task | None = None
         self._boot_state()
 
     def _boot_state(self) -> None:
@@ -94,8 +102,32 @@ class LedBoard(LineDevice):
         self.level = [255] * n
 
     def start(self) -> None:
+        """Power-up or a replug: the bootloader for ``boot_s``, then the sketch says READY."""
+        if self.config.boot_s:
+            self._booting = asyncio.create_task(self._boot())
+            return
         self.start_serving()
         self.write("READY LABFLOW-LEDS 1.0")
+
+    async def _boot(self) -> None:
+        # The bootloader waits for an upload that never comes, then starts the sketch: a
+        # timeout, not work, so on a simulated clock the host's own timeouts run meanwhile.
+        never = asyncio.Event()
+        if math.isinf(self.config.boot_s):
+            await never.wait()  # stuck in the bootloader for good
+        with contextlib.suppress(TimeoutError):
+            async with clock.get().timeout(self.config.boot_s):
+                await never.wait()
+        self._booting = None
+        self._lines.clear()  # what the host sent to the bootloader never reaches the sketch
+        self.start_serving()
+        self.write("READY LABFLOW-LEDS 1.0")
+
+    def stop_serving(self) -> None:
+        if self._booting is not None:
+            self._booting.cancel()
+            self._booting = None
+        super().stop_serving()
 
     def unplugged(self) -> None:
         """The USB cable came out: the board resets and every relay opens."""

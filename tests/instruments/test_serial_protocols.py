@@ -154,3 +154,27 @@ def test_gauge_scan_and_height_lines(scripted_pty):
     assert s.tolist() == [-1.0, -0.5, 0.0, 0.5, 1.0]
     assert h[[0, 1, 3, 4]].tolist() == [0.5, 0.51, 0.52, 0.5] and math.isnan(h[2])
     assert math.isnan(free)
+
+
+def test_a_booting_gauge_is_waited_for_and_its_ready_line_is_no_reply(scripted_pty):
+    from labflow_profilometer.gauge import Gauge
+
+    heard = []
+
+    def booting(line: str) -> str | None:
+        heard.append(line)
+        if len(heard) <= 2:
+            return None  # in its bootloader: deaf
+        if len(heard) == 3:
+            return "READY LABFLOW-GAUGE 1.0"  # the sketch starts (and missed this ID?)
+        return "ID LABFLOW-GAUGE 1.0 RANGE 1.000 STROKE 12.000" if line == "ID?" else "OK"
+
+    peer = scripted_pty(booting)
+
+    async def main():
+        async with Gauge(peer.port) as g:
+            return g.stroke_mm, g.line.recovered
+
+    stroke, recovered = sim_run(main)
+    assert peer.lines == ["ID?", "ID?", "ID?", "ID?", "SPEED 5.000"]
+    assert stroke == 12.0 and recovered == 0

@@ -16,8 +16,16 @@
 //
 // Wiring: each SSR's control input on a PWM pin (below) through its series resistor, SSR
 // minus to GND. Use DC-output SSRs rated for the LED supply. A duty below 255 drives the SSR
-// with the pin's PWM (about 490 Hz on these pins); check the SSR's turn-on time allows it, or
-// keep levels at 255 and dim with the LED driver instead.
+// with the pin's PWM, whose frequency on an Uno (16 MHz ATmega328P) depends on the timer:
+//   channel 1, D3: Timer2, about 490 Hz (a 2.04 ms period)
+//   channel 2, D5: Timer0, about 980 Hz (a 1.02 ms period; Timer0 also runs millis())
+//   channel 3, D6: Timer0, about 980 Hz (1.02 ms)
+//   channel 4, D9: Timer1, about 490 Hz (2.04 ms)
+// An SSR follows a pulse only if its turn-on plus turn-off time is small against the pulse:
+// at duty n the pulse lasts n/255 of the period, so channels 2 and 3 need an SSR twice as
+// fast as channels 1 and 4 do for the same level. Check the SSR's datasheet times against the
+// shortest pulse you use (e.g. 10 % duty: 0.1 ms on D5/D6, 0.2 ms on D3/D9), dim on channels
+// 1 and 4 where it is tight, or keep levels at 255 and dim with the LED driver instead.
 
 #include <Arduino.h>
 #include <ctype.h>

@@ -153,7 +153,6 @@ class SerialLine:
             log.warning("%s: %s to %r; trying again", self.name, last, line)
         raise LineError(f"{self.name}: {line!r}: {last} ({self.retries + 1} tries)")
 
-
     def _boot_wait(self, wait: float) -> float:
         """How long to wait for a reply: while booting, no later than the boot's end."""
         if self._boot_until is None:

@@ -244,8 +244,11 @@ def train(
     net = build_net(config)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, len(train_data) // config.batch)
+    total_steps = config.epochs * steps_per_epoch
+    # OneCycleLR divides by its warm-up's length in steps less one, so a warm-up of exactly one
+    # step (10 steps in all) divides by zero: warm up over two steps there.
     sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch, pct_start=0.1
+        opt, max_lr=config.lr, total_steps=total_steps, pct_start=0.2 if total_steps == 10 else 0.1
     )
 
     def validate() -> tuple[float, float]:

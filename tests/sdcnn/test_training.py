@@ -92,3 +92,9 @@ def test_the_shipped_weights_name_the_commit_and_command_that_made_them():
     assert len(provenance["commit"]) == 40
     benchmarks = (weights.parents[2] / "docs" / "benchmarks.md").read_text()
     assert provenance["commit"][:7] in benchmarks and "sdcnn.provenance.json" in benchmarks
+
+
+def test_ten_steps_in_all_train_too():
+    # 45 training films in one batch, 10 epochs: OneCycleLR's one-step warm-up divided by zero
+    ten = TrainConfig(**{**TINY.__dict__, "epochs": 10, "batch": 45})
+    assert len(train(ten).history) == 11

@@ -1,4 +1,4 @@
-"""Errors that reach the user as one line."""
+"""Errors that reach the user as one line (or a few, when they must show what differs)."""
 
 
 class UsageError(Exception):
@@ -7,3 +7,18 @@ class UsageError(Exception):
     The CLI prints ``str(error)`` as one line and exits non-zero; plugins raise it from their
     commands and factories for anything the user can fix.
     """
+
+
+class StopRunSetup(UsageError):
+    """The run cannot start as asked (e.g. resuming a run whose recipe changed).
+
+    Raised before any device is opened; the message says what to do instead.
+    """
+
+
+class RunAlreadyFinished(Exception):
+    """``--resume`` of a run that already finished: nothing to do, and nothing was changed."""
+
+
+class StageError(Exception):
+    """A stage failed, or asked for something it cannot have; the message names the stage."""

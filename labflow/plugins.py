@@ -11,11 +11,23 @@ import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Any
+from typing import Any, Literal, overload
 
 import pluggy
+from pydantic import BaseModel
 
 from labflow import hookspecs
+from labflow.protocols import (
+    AnalyserFactory,
+    Command,
+    DeviceFactory,
+    EndEffectorFactory,
+    PlannerFactory,
+    PosePredictorFactory,
+    SegmenterFactory,
+    SinkFactory,
+    StageFactory,
+)
 
 ENTRY_POINT_GROUP = "labflow"
 ALLOW_ENV = "LABFLOW_PLUGINS"
@@ -61,7 +73,7 @@ class Entry:
     plugin: str
     kind: str
     name: str
-    factory: Callable[..., Any]
+    factory: Any  # a factory; for commands and benchmarks, the Command itself
 
 
 class Registry:
@@ -91,7 +103,29 @@ class Registry:
     def names(self, kind: str) -> list[str]:
         return sorted(self._entries[kind])
 
-    def get(self, kind: str, name: str) -> Callable[..., Any]:
+    @overload
+    def get(self, kind: Literal["device"], name: str) -> DeviceFactory: ...
+    @overload
+    def get(self, kind: Literal["end_effector"], name: str) -> EndEffectorFactory: ...
+    @overload
+    def get(self, kind: Literal["segmenter"], name: str) -> SegmenterFactory: ...
+    @overload
+    def get(self, kind: Literal["pose_predictor"], name: str) -> PosePredictorFactory: ...
+    @overload
+    def get(self, kind: Literal["planner"], name: str) -> PlannerFactory: ...
+    @overload
+    def get(self, kind: Literal["analyser"], name: str) -> AnalyserFactory: ...
+    @overload
+    def get(self, kind: Literal["sink"], name: str) -> SinkFactory: ...
+    @overload
+    def get(self, kind: Literal["stage"], name: str) -> StageFactory: ...
+    @overload
+    def get(self, kind: Literal["command", "benchmark"], name: str) -> Command: ...
+    @overload
+    def get(self, kind: str, name: str) -> Any: ...
+
+    def get(self, kind: str, name: str) -> Any:
+        """The factory (or, for commands and benchmarks, the command) ``name`` of ``kind``."""
         try:
             return self._entries[kind][name].factory
         except KeyError:
@@ -111,6 +145,14 @@ class Registry:
     @property
     def hook(self) -> Any:
         return self.pm.hook
+
+
+def instantiate(factory: Callable[..., Any], params: dict[str, Any], *args: Any) -> Any:
+    """Call a plugin factory, validating ``params`` with its ``Params`` model when it has one."""
+    model = getattr(factory, "Params", None)
+    if isinstance(model, type) and issubclass(model, BaseModel):
+        params = dict(model.model_validate(params))
+    return factory(*args, **params)
 
 
 def allowed_plugins() -> set[str] | None:

@@ -8,14 +8,21 @@ what its measurements hold through a :class:`MeasurementSchema`.
 from __future__ import annotations
 
 import argparse
-from collections.abc import AsyncIterator, Mapping, Sequence
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from labflow.geometry import PixelFrame, Pose, Region
+from labflow.geometry import ContactRules, PixelFrame, Pose, Region
+
+if TYPE_CHECKING:
+    from labflow.clock import Clock
+    from labflow.engine.graph import StageGraph, StageNode
+    from labflow.plugins import Registry
+    from labflow.recipe import FilmSpec, Recipe
 
 Status = Literal["measured", "flagged", "skipped", "failed"]
 FieldType = Literal["float", "int", "bool", "str"]
@@ -267,11 +274,16 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
+Emit = Callable[[Any], Awaitable[None]]
+
+
 @runtime_checkable
 class Stage(Protocol):
     """A pipeline stage: reads items from ``inbox`` (None for a source) and emits items."""
 
-    async def run(self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Any) -> None: ...
+    async def run(
+        self, ctx: StageContext, inbox: AsyncIterator[Any] | None, emit: Emit
+    ) -> None: ...
 
 
 @runtime_checkable
@@ -282,3 +294,131 @@ class Command(Protocol):
 
     def configure(self, parser: argparse.ArgumentParser) -> None: ...
     def run(self, args: argparse.Namespace) -> int: ...
+
+
+# --- What a running stage sees --------------------------------------------------------------
+
+
+class StageContext(Protocol):
+    """Everything a running stage may use; the engine hands each stage one of these.
+
+    Stages never touch the engine: they pass safe points with :meth:`checkpoint`, commit
+    through :meth:`record` and friends, and talk to devices through :meth:`device`.
+    """
+
+    node: StageNode
+    graph: StageGraph
+    recipe: Recipe
+    registry: Registry
+    layout: list[FilmSpec]
+    run: RunInfo
+    clock: Clock
+    effector: EndEffector | None
+    devices: dict[str, Any]
+    all_devices: dict[str, Any]
+    log: logging.Logger
+
+    def rng(self, salt: str = "") -> np.random.Generator: ...
+    def device(self, role: str) -> Any: ...
+    async def checkpoint(self) -> None: ...
+    async def publish(self, kind: str, **data: Any) -> None: ...
+    def record_films(self, batch: str, films: Sequence[Film]) -> None: ...
+    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]: ...
+    def done(self, batch: str) -> set[tuple[str, int]]: ...
+    def set_total(self, n: int) -> None: ...
+    def add_total(self, n: int) -> None: ...
+    async def record(self, batch: str, m: Measurement) -> None: ...
+    async def wait_downstream(self) -> None: ...
+
+
+# --- Optional capabilities: what the core looks for, declared instead of guessed ------------
+#
+# The core checks these with ``isinstance``; an object has a capability when it has the
+# members, whatever it inherits from.
+
+
+@runtime_checkable
+class Openable(Protocol):
+    """A device that connects before use; ``open`` may already send commands."""
+
+    async def open(self) -> None: ...
+
+
+@runtime_checkable
+class Closable(Protocol):
+    """A device (or sink) to release at the end of the run; ``close`` may be async."""
+
+    def close(self) -> Awaitable[None] | None: ...
+
+
+@runtime_checkable
+class HasAddresses(Protocol):
+    """A device that serves others (a simulated lab): ``${device.key}`` in a recipe is
+    replaced by ``addresses[key]`` once it is open."""
+
+    addresses: Mapping[str, str]
+
+
+@runtime_checkable
+class SeparatelyGuarded(Protocol):
+    """A device made of independent parts: the coroutine methods named here each run under
+    a lock of their own, not the device's lock."""
+
+    separately_guarded: Collection[str]
+
+
+@runtime_checkable
+class MakesSafe(Protocol):
+    """Something that can put the lab in a safe state (an end effector, a source meter)."""
+
+    def make_safe(self) -> Awaitable[None] | None: ...
+
+
+@runtime_checkable
+class HasContactRules(Protocol):
+    """An end effector whose contacts must obey geometric rules (checked before touchdown)."""
+
+    rules: ContactRules
+
+
+@runtime_checkable
+class Describable(Protocol):
+    """A stage that says what it will do, for ``labflow run --dry-run``."""
+
+    def describe(self, graph: StageGraph) -> str: ...
+
+
+@runtime_checkable
+class Estimable(Protocol):
+    """A stage that estimates its own duration in seconds (None: cannot tell)."""
+
+    def estimate_s(self, graph: StageGraph) -> float | None: ...
+
+
+@runtime_checkable
+class PlansContacts(Protocol):
+    """A stage that knows, before the run, how many contacts it will plan.
+
+    The graph sums these into :attr:`StageGraph.planned_contacts` when it is compiled.
+    """
+
+    def planned_contacts(self, graph: StageGraph) -> int: ...
+
+
+@runtime_checkable
+class EstimatesContacts(Protocol):
+    """An end-effector factory that models the seconds one contact takes."""
+
+    def estimate_contact_s(self, graph: StageGraph) -> float: ...
+
+
+# --- Factories, one type per plugin kind (see labflow.hookspecs) ----------------------------
+
+DeviceFactory = Callable[..., Any]  # factory(**params) -> device
+EndEffectorFactory = Callable[..., EndEffector]  # factory(devices: dict, **params)
+SegmenterFactory = Callable[..., Segmenter]
+PosePredictorFactory = Callable[..., PosePredictor]
+PlannerFactory = Callable[..., Planner]
+AnalyserFactory = Callable[..., Analyser]
+SinkFactory = Callable[..., Sink]  # factory(run: RunInfo, **params)
+StageFactory = Callable[..., Stage]

@@ -12,13 +12,16 @@ import hashlib
 import re
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from labflow import yamlsafe
+from labflow.errors import StageError
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
+from labflow.protocols import HasAddresses
 
 
 class RecipeError(ValueError):
@@ -182,6 +185,39 @@ class LoadedRecipe:
     def error(self, path: tuple[str | int, ...], message: str) -> RecipeError:
         """A RecipeError pointing at ``path`` in this recipe."""
         return RecipeError(self.source, _line_for(self.lines, path), _dotted(path), message)
+
+
+# --- device addresses ------------------------------------------------------------------------
+
+# ``${device.key}`` in a device's params: ``key`` of the addresses that ``device`` serves.
+ADDRESS_REF = re.compile(r"\$\{([A-Za-z_][\w-]*)\.([\w-]+)\}")
+
+
+def resolve_addresses(params: Any, devices: Mapping[str, object]) -> Any:
+    """Replace ``${device.key}`` in string params with ``devices[device].addresses[key]``.
+
+    This is how a recipe points real drivers at simulators it started in-process: the
+    simulated lab is a device declared first, and its ``addresses`` (ports, VISA resources)
+    are only known once it is open (:class:`~labflow.protocols.HasAddresses`).
+    """
+    if isinstance(params, dict):
+        return {k: resolve_addresses(v, devices) for k, v in params.items()}
+    if isinstance(params, list):
+        return [resolve_addresses(v, devices) for v in params]
+    if not isinstance(params, str):
+        return params
+
+    def lookup(match: re.Match[str]) -> str:
+        device, key = match.groups()
+        if device not in devices:
+            raise StageError(f"'{match.group(0)}': device '{device}' is not open yet")
+        opened = devices[device]
+        addresses = opened.addresses if isinstance(opened, HasAddresses) else {}
+        if key not in addresses:
+            raise StageError(f"'{match.group(0)}': device '{device}' has no address '{key}'")
+        return str(addresses[key])
+
+    return ADDRESS_REF.sub(lookup, params)
 
 
 def _dotted(loc: tuple[str | int, ...]) -> str:
@@ -353,7 +389,7 @@ def _address_refs(value: Any) -> list[str]:
     if isinstance(value, list):
         return [r for v in value for r in _address_refs(v)]
     if isinstance(value, str):
-        return re.findall(r"\$\{([A-Za-z_][\w-]*)\.[\w-]+\}", value)
+        return [device for device, _ in ADDRESS_REF.findall(value)]
     return []
 
 

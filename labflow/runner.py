@@ -13,6 +13,7 @@ import asyncio
 import json
 import logging
 import signal
+import sqlite3
 import sys
 import threading
 import time
@@ -22,8 +23,9 @@ from typing import Any
 from labflow import clock as clocks
 from labflow import recipe as recipes
 from labflow.engine import Engine, Outcome, State, compile_recipe
-from labflow.errors import UsageError
+from labflow.errors import RunAlreadyFinished, UsageError
 from labflow.progress import Progress
+from labflow.store import DB_NAME, damaged
 
 EXIT_STOPPED = 3
 
@@ -107,7 +109,13 @@ def main(args: argparse.Namespace) -> int:
         force=args.force,
         progress=Progress(),
     )
-    outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+    try:
+        outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+    except RunAlreadyFinished as done:
+        print(f"labflow: {done}")
+        return 0
+    except sqlite3.DatabaseError as exc:
+        raise damaged(run_dir / DB_NAME, exc) or exc from None
     write_summary(run_dir, outcome.summary)
     print_result(run_dir, outcome)
     if outcome.state is State.FAILED:

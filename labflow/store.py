@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import sqlite3
 import time
 from collections.abc import Iterator, Sequence
@@ -23,10 +24,12 @@ from typing import Any
 
 import numpy as np
 
+from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose, Region
 from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
 
 DB_NAME = "store.sqlite"
+_NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -55,8 +58,22 @@ CREATE TABLE IF NOT EXISTS arrays (
 """
 
 
-class StoreError(Exception):
-    """The run directory cannot be used as asked."""
+class StoreError(UsageError):
+    """The run directory cannot be used as asked (the message says what to do)."""
+
+
+# SQLite's codes for a file whose pages are not a sound database.
+_DAMAGED = ("SQLITE_CORRUPT", "SQLITE_NOTADB")
+
+
+def damaged(path: Path, exc: sqlite3.DatabaseError) -> StoreError | None:
+    """The error to show for a store that SQLite finds damaged; None for any other error."""
+    if getattr(exc, "sqlite_errorname", "") not in _DAMAGED:
+        return None
+    return StoreError(
+        f"{path} is damaged ({exc}); recover what it holds into a new file with: "
+        f"sqlite3 {path} .recover | sqlite3 {path.with_name('recovered.sqlite')}"
+    )
 
 
 class Store:
@@ -66,13 +83,17 @@ class Store:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / DB_NAME
-        self.db = sqlite3.connect(self.path, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
         level = synchronous.upper()
         if level not in ("NORMAL", "FULL"):
             raise StoreError(f"synchronous must be normal or full, not {synchronous!r}")
-        self.db.execute(f"PRAGMA synchronous={level}")
-        self.db.executescript(_SCHEMA)
+        self.db = sqlite3.connect(self.path, isolation_level=None)
+        try:
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute(f"PRAGMA synchronous={level}")
+            self.db.executescript(_SCHEMA)
+        except sqlite3.DatabaseError as exc:
+            self.db.close()
+            raise damaged(self.path, exc) or exc from None
         self.session: int | None = None
 
     def close(self) -> None:
@@ -120,6 +141,11 @@ class Store:
                 "UPDATE sessions SET wall_s = ?, sim_s = ?, outcome = ? WHERE id = ?",
                 (wall_s, sim_s, outcome, self.session),
             )
+
+    def last_outcome(self) -> str | None:
+        """How the latest session ended ('running' if it was killed); None before any."""
+        row = self.db.execute("SELECT outcome FROM sessions ORDER BY id DESC LIMIT 1").fetchone()
+        return row[0] if row else None
 
     def totals(self) -> tuple[float, float]:
         """Wall and simulated seconds over every session of the run."""
@@ -290,6 +316,23 @@ class Store:
         return {
             n: np.frombuffer(d, dtype=np.dtype(t)).reshape(json.loads(s)) for n, t, s, d in rows
         }
+
+    def reasons(self) -> dict[str, int]:
+        """Why each pose that was not simply measured is not: a tally by reason.
+
+        The numbers in a reason (distances, heights) are blanked, so like reasons count
+        together: ``{"skipped: too close to the edge (# mm)": 3, ...}``, sorted by reason.
+        """
+        tally: dict[str, int] = {}
+        rows = self.db.execute(
+            "SELECT status, COALESCE(reason, ''), COUNT(*) FROM measurements "
+            "WHERE status != 'measured' GROUP BY status, reason"
+        )
+        for status, reason, n in rows:
+            text = _NUMBER.sub("#", reason) or "no reason given"
+            key = text if text.startswith(status) else f"{status}: {text}"
+            tally[key] = tally.get(key, 0) + int(n)
+        return dict(sorted(tally.items()))
 
     def counts(self) -> dict[str, int]:
         total, valid = self.db.execute(

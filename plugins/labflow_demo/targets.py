@@ -30,9 +30,8 @@ class DemoTargets:
     def describe(self, graph: Any) -> str:
         return f"{len(graph.layout)} films x {self.k} fixed poses"
 
-    def estimate_s(self, graph: Any) -> float:
-        graph.planned_contacts = len(graph.layout) * self.k
-        return 0.0
+    def planned_contacts(self, graph: Any) -> int:
+        return len(graph.layout) * self.k
 
     def films(self, layout: list[Any], pitch: float, origin: tuple[float, float]) -> list[Film]:
         out = []

@@ -42,9 +42,8 @@ class HandPoses:
         films = len({p.film for p in self.p.poses})
         return f"{len(self.p.poses)} hand-placed poses on {films} films ({self.p.segmenter})"
 
-    def estimate_s(self, graph: Any) -> float:
-        graph.planned_contacts = len(self.p.poses)
-        return 0.0
+    def planned_contacts(self, graph: Any) -> int:
+        return len(self.p.poses)
 
     async def run(
         self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Callable[[Any], Awaitable[None]]

@@ -41,9 +41,8 @@ class PredictPosesStage:
     def describe(self, graph: Any) -> str:
         return f"{self.predictor_name}, k={self.k} per film"
 
-    def estimate_s(self, graph: Any) -> float:
-        graph.planned_contacts = len(getattr(graph, "layout", []) or []) * self.k
-        return 0.0
+    def planned_contacts(self, graph: Any) -> int:
+        return len(graph.layout) * self.k
 
     def _predictor(self, mm_per_px: float) -> Any:
         if mm_per_px not in self._by_scale:

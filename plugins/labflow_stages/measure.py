@@ -32,7 +32,7 @@ class MeasureStage:
 
     def estimate_s(self, graph: Any) -> float | None:
         per_contact = graph.effector_estimate_s()
-        count = getattr(graph, "planned_contacts", None)
+        count = graph.planned_contacts
         if per_contact is None or not count:
             return None
         return per_contact * count

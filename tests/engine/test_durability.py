@@ -134,7 +134,11 @@ def test_resume_refuses_a_changed_recipe_unless_forced(tmp_path):
     changed.write_text(changed.read_text().replace("seed: 1", "seed: 2"))
     proc = labflow("run", str(changed), "--resume", str(run_dir))
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and "recipe changed" in err and len(err.strip().splitlines()) == 1
+    # It says what changed and how to go on, with no Python class name.
+    assert proc.returncode == 1 and "recipe changed" in err, err
+    assert "-seed: 1" in err and "+seed: 2" in err and "--force" in err, err
+    assert "StopRunSetup" not in err and "Error" not in err, err
+    assert len(err.strip().splitlines()) <= 6, err
     proc = labflow("run", str(changed), "--resume", str(run_dir), "--force")
     assert proc.wait(timeout=60) == 0
 
@@ -155,3 +159,44 @@ def test_export_writes_one_row_per_measurement_with_metadata_and_fields(tmp_path
     bad = labflow("export", str(tmp_path / "nothing"), "--out", str(out_csv))
     _, err = bad.communicate(timeout=60)
     assert bad.returncode == 1 and "no labflow run here" in err
+
+
+def _snapshot(run_dir: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+
+
+def test_resuming_a_finished_run_changes_nothing(tmp_path):
+    recipe = demo_variant(tmp_path, 1, 2)
+    run_dir = tmp_path / "run"
+    assert labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "1e6").wait(60) == 0
+    before = _snapshot(run_dir)
+    assert "summary.json" in before and "store.sqlite" in before
+    proc = labflow("run", str(recipe), "--resume", str(run_dir), "--time-scale", "1e6")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "already finished" in out and "12 measurements" in out, out
+    assert _snapshot(run_dir) == before  # no session, no run-2.rrd, the same summary
+    db = sqlite3.connect(run_dir / "store.sqlite")
+    assert db.execute("SELECT COUNT(*) FROM sessions").fetchone()[0] == 1
+
+
+def test_a_damaged_store_is_named_with_how_to_recover_it(tmp_path):
+    recipe = demo_variant(tmp_path, 1, 2)
+    run_dir = tmp_path / "run"
+    proc = labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "1e6")
+    proc.wait(60)
+    db = sqlite3.connect(run_dir / "store.sqlite")
+    db.execute("UPDATE sessions SET outcome = 'stopped'")  # as if stopped: there is work left
+    db.commit()
+    db.close()
+    store = run_dir / "store.sqlite"
+    data = bytearray(store.read_bytes())
+    page = int.from_bytes(data[16:18], "big")
+    data[100:page] = bytes(range(256)) * ((page - 100) // 256) + bytes((page - 100) % 256)
+    store.write_bytes(bytes(data))  # the schema page is garbage; the header is intact
+    proc = labflow("run", str(recipe), "--resume", str(run_dir))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert str(store) in err and f"sqlite3 {store} .recover" in err, err
+    assert "DatabaseError" not in err and "Error:" not in err, err
+    assert len(err.strip().splitlines()) == 1, err

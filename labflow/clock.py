@@ -28,10 +28,12 @@ import contextvars
 import selectors
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from concurrent.futures import Executor
 from contextlib import asynccontextmanager, contextmanager
-from typing import Any, TypeVar
+from typing import Any, TypeVar, TypeVarTuple, Unpack
 
 T = TypeVar("T")
+Ts = TypeVarTuple("Ts")
 
 _current: contextvars.ContextVar[Clock] = contextvars.ContextVar("labflow_clock")
 
@@ -153,7 +155,7 @@ class SimClock(Clock):
             task.cancel()
 
         handle = loop.call_at(loop.time() + max(0.0, seconds), fire)
-        deadlines = getattr(loop, "deadlines", set())
+        deadlines: set[asyncio.TimerHandle] = getattr(loop, "deadlines", set())
         deadlines.add(handle)
         try:
             yield
@@ -234,7 +236,9 @@ class _SimLoop(asyncio.SelectorEventLoop):
     def time(self) -> float:
         return self.virtual
 
-    def run_in_executor(self, executor: Any, func: Callable[..., T], *args: Any) -> Any:
+    def run_in_executor(
+        self, executor: Executor | None, func: Callable[[Unpack[Ts]], T], *args: *Ts
+    ) -> asyncio.Future[T]:
         future = super().run_in_executor(executor, func, *args)
         self.threads += 1
 
@@ -247,7 +251,8 @@ class _SimLoop(asyncio.SelectorEventLoop):
     def next_jump(self) -> tuple[float | None, bool]:
         """The earliest timer to jump to, preferring any that is not a deadline."""
         earliest_deadline = None
-        for handle in sorted(self._scheduled, key=lambda h: h.when()):
+        scheduled = self._scheduled  # type: ignore[attr-defined]  # asyncio's timer heap
+        for handle in sorted(scheduled, key=lambda h: h.when()):
             if handle.cancelled():
                 continue
             if handle in self.deadlines:

@@ -41,7 +41,7 @@ def trapezoid_time(distance: np.ndarray | float, axis: AxisLimits) -> np.ndarray
 def trapezoid_position(t: float, distance: float, axis: AxisLimits) -> float:
     """Distance covered after ``t`` seconds of a rest-to-rest move of ``distance`` (>= 0)."""
     v, a = axis.speed, axis.accel
-    total = trapezoid_time(distance, axis)
+    total = float(trapezoid_time(distance, axis))
     if t <= 0:
         return 0.0
     if t >= total:
@@ -73,7 +73,7 @@ class MotionModel:
         """Seconds for one XY+yaw move between two poses."""
         dxy = math.hypot(b.x - a.x, b.y - a.y)
         dyaw = abs(b.theta_deg - a.theta_deg)
-        return max(trapezoid_time(dxy, self.xy), trapezoid_time(dyaw, self.yaw))
+        return max(float(trapezoid_time(dxy, self.xy)), float(trapezoid_time(dyaw, self.yaw)))
 
     def z_time(self, dz: float) -> float:
         return float(trapezoid_time(dz, self.z))

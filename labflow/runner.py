@@ -165,14 +165,16 @@ async def _prompt(engine: Engine) -> str:
             text = input("labflow: paused, contact made safe. [r]esume or [s]top? ")
         except EOFError:
             text = "s"
-        if not answer.done():
-            loop.call_soon_threadsafe(
-                lambda: answer.done() or answer.set_result(text.strip().lower())
-            )
+        def give() -> None:
+            if not answer.done():
+                answer.set_result(text.strip().lower())
+
+        loop.call_soon_threadsafe(give)
 
     threading.Thread(target=read, daemon=True).start()
     stop_wait = asyncio.ensure_future(engine.wait_stop())
-    done, _ = await asyncio.wait({answer, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+    waiting: set[asyncio.Future[Any]] = {answer, stop_wait}
+    done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
     stop_wait.cancel()
     if answer in done and answer.result().startswith("r"):
         return "resume"

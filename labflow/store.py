@@ -20,7 +20,7 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -132,7 +132,7 @@ class Store:
     def begin_session(self) -> int:
         with self._tx():
             cur = self.db.execute("INSERT INTO sessions (started) VALUES (?)", (time.time(),))
-        self.session = int(cur.lastrowid)
+        self.session = cast(int, cur.lastrowid)  # set by every INSERT
         return self.session
 
     def end_session(self, wall_s: float, sim_s: float, outcome: str) -> None:
@@ -186,7 +186,7 @@ class Store:
 
         A film whose region kind is not kept has ``region`` None.
         """
-        regions = {}
+        regions: dict[tuple[str, str], Region] = {}
         for batch, fid, kind, frame, shape, data in self.db.execute(
             "SELECT batch, id, kind, frame, shape, data FROM film_regions"
         ):
@@ -201,8 +201,8 @@ class Store:
             else:
                 regions[batch, fid] = PolygonRegion(np.frombuffer(data, "<f8").reshape(dims))
         return [
-            (f["batch"], Film(f["id"], regions.get((f["batch"], f["id"])), (f["cx"], f["cy"]),
-                              f["metadata"]))
+            (f["batch"], Film(f["id"], regions.get((f["batch"], f["id"])),  # type: ignore[arg-type]
+                              (f["cx"], f["cy"]), f["metadata"]))  # (None: documented above)
             for f in self.films()
         ]
 
@@ -264,7 +264,7 @@ class Store:
                     self.session,
                 ),
             )
-            mid = int(cur.lastrowid)
+            mid = cast(int, cur.lastrowid)
             for name, arr in m.arrays.items():
                 a = np.ascontiguousarray(arr)
                 self.db.execute(

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from concurrent.futures import Future
 from typing import Any, TypeVar
 
@@ -67,7 +67,7 @@ class LabServer:
             if not ready.done():
                 ready.set_exception(exc)
 
-    def call(self, fn: Callable[[], Awaitable[T]], timeout_s: float = 30.0) -> T:
+    def call(self, fn: Callable[[], Coroutine[Any, Any, T]], timeout_s: float = 30.0) -> T:
         """Run ``await fn()`` on the lab's own loop (to read its state safely)."""
         assert self._loop is not None, "the lab is not running"
         return asyncio.run_coroutine_threadsafe(fn(), self._loop).result(timeout_s)

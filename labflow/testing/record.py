@@ -58,6 +58,7 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self.port = ""  # serial: the pty the driver opens
         self.resource = ""  # TCP: the VISA resource the driver opens
+        self._fds: tuple[int, ...] = ()  # serial: the file descriptors to close
 
     # -- constructors --
 
@@ -177,7 +178,7 @@ class Recorder:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(1.0)
-        for fd in getattr(self, "_fds", ()):
+        for fd in self._fds:
             with contextlib.suppress(OSError):
                 os.close(fd)
 

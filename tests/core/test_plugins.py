@@ -91,12 +91,17 @@ def hook_names() -> list[str]:
     ]
 
 
-def test_every_hook_has_a_one_line_doc_and_is_in_the_guide():
+def test_every_hook_documents_when_it_fires_and_each_argument_and_is_in_the_guide():
+    # (This once asked for one-line docs; issue 23 asks for pytest-style docs instead: a
+    # summary paragraph, then every argument.)
     guide = (ROOT / "docs" / "plugins.md").read_text()
     documented = set(re.findall(r"`(labflow_[a-z_]+)\(", guide))
     for name in hook_names():
-        doc = inspect.getdoc(getattr(hookspecs, name))
-        assert doc and len(doc.splitlines()) == 1, f"{name} needs a one-line doc"
+        spec = getattr(hookspecs, name)
+        doc = inspect.getdoc(spec)
+        assert doc and doc.split("\n\n")[0].rstrip().endswith("."), f"{name} needs a summary"
+        for arg in inspect.signature(spec).parameters:
+            assert f":param {arg}:" in doc, f"{name} does not document '{arg}'"
         assert name in documented, f"{name} is missing from docs/plugins.md"
     assert documented <= set(hook_names()), "docs/plugins.md names hooks that do not exist"
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.protocols import Event, Film, Measurement, Target
+from labflow.protocols import AnalysesFilms, Event, Film, Measurement, Target
 
 log = logging.getLogger("labflow.analysis")
 
@@ -113,10 +113,9 @@ class AnalysisHub:
 
     async def _film(self, batch: str, film: Film, ms: list[Measurement]) -> None:
         for name, analyser in list(self.analysers.items()):
-            fn = getattr(analyser, "analyse_film", None)
-            if fn is None or name in self.detached:
+            if not isinstance(analyser, AnalysesFilms) or name in self.detached:
                 continue
-            result = await self._call(name, fn, film, ms)
+            result = await self._call(name, analyser.analyse_film, film, ms)
             if result is not None:
                 data = {**result, "batch": batch, "film": film.id, "analyser": name}
                 self._publish(Event("film_analysis", data, self._now()))

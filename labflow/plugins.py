@@ -20,6 +20,7 @@ from labflow import hookspecs
 from labflow.protocols import (
     AnalyserFactory,
     Command,
+    Configurable,
     DeviceFactory,
     EndEffectorFactory,
     PlannerFactory,
@@ -147,10 +148,19 @@ class Registry:
         return self.pm.hook
 
 
+def params_model(factory: Any) -> type[BaseModel] | None:
+    """The pydantic model that validates a factory's params (:class:`Configurable`), if any."""
+    if isinstance(factory, Configurable):
+        model = factory.Params
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            return model
+    return None
+
+
 def instantiate(factory: Callable[..., Any], params: dict[str, Any], *args: Any) -> Any:
     """Call a plugin factory, validating ``params`` with its ``Params`` model when it has one."""
-    model = getattr(factory, "Params", None)
-    if isinstance(model, type) and issubclass(model, BaseModel):
+    model = params_model(factory)
+    if model is not None:
         params = dict(model.model_validate(params))
     return factory(*args, **params)
 

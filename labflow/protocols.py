@@ -382,6 +382,22 @@ class HasContactRules(Protocol):
 
 
 @runtime_checkable
+class Configurable(Protocol):
+    """A factory whose ``Params`` (a pydantic model) validates its recipe params, so that
+    ``labflow check`` names a bad parameter's line before anything runs."""
+
+    Params: type[Any]
+
+
+@runtime_checkable
+class AnalysesFilms(Protocol):
+    """An analyser that also gives a result per film, as soon as a film's last planned pose
+    is committed (while the robot moves on)."""
+
+    def analyse_film(self, film: Film, measurements: Sequence[Measurement]) -> dict[str, Any]: ...
+
+
+@runtime_checkable
 class Describable(Protocol):
     """A stage that says what it will do, for ``labflow run --dry-run``."""
 

@@ -14,7 +14,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict
 
 from labflow.geometry import Pose, check_contact
-from labflow.protocols import Film, FilmSet, Measurement, Plan, Target
+from labflow.protocols import Film, FilmSet, HasContactRules, Measurement, Plan, Target
 
 
 class MeasureParams(BaseModel):
@@ -76,7 +76,7 @@ class MeasureStage:
         targets = ctx.record_targets(plan.batch, plan.targets)
         done = ctx.done(plan.batch)
         ctx.add_total(len(targets) - len(done))
-        rules = getattr(ctx.effector, "rules", None)
+        rules = ctx.effector.rules if isinstance(ctx.effector, HasContactRules) else None
         await ctx.publish(
             "plan",
             batch=plan.batch,

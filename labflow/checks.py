@@ -27,6 +27,8 @@ from typing import Any, TypeGuard
 from pydantic import BaseModel
 
 from labflow.plugins import KINDS, Registry, UnknownPluginError, closest, get_registry
+from labflow.plugins import params_model as plugin_params_model
+from labflow.protocols import DeclaresAddresses
 from labflow.recipe import ADDRESS_REF, PLUGIN_KIND_KEY, LoadedRecipe
 
 Path = tuple[str | int, ...]
@@ -53,8 +55,8 @@ def check_recipe(loaded: LoadedRecipe, registry: Registry | None = None) -> Load
     """Raise the first plugin reference or address reference that does not resolve."""
     registry = registry or get_registry()
     for kind, name, params, path in _plugins_used(loaded):
-        params_model = getattr(registry.get(kind, name), "Params", None)
-        if _is_model(params_model):
+        params_model = plugin_params_model(registry.get(kind, name))
+        if params_model is not None:
             _check_plugin_refs(loaded, registry, params_model, params, (*path, "params"))
     _check_address_refs(loaded, registry)
     return loaded
@@ -62,8 +64,7 @@ def check_recipe(loaded: LoadedRecipe, registry: Registry | None = None) -> Load
 
 def address_keys(factory: Any) -> tuple[str, ...] | None:
     """The address keys a device plugin declares, or None if it publishes none."""
-    keys = getattr(factory, "address_keys", None)
-    return tuple(keys) if keys is not None else None
+    return tuple(factory.address_keys) if isinstance(factory, DeclaresAddresses) else None
 
 
 # --- plugin names in params -------------------------------------------------------------------

@@ -360,6 +360,14 @@ class HasAddresses(Protocol):
 
 
 @runtime_checkable
+class DeclaresAddresses(Protocol):
+    """A device factory that names, before anything opens, the keys its devices will have in
+    ``addresses`` (so ``labflow check`` can resolve ``${device.key}``)."""
+
+    address_keys: Collection[str]
+
+
+@runtime_checkable
 class SeparatelyGuarded(Protocol):
     """A device made of independent parts: the coroutine methods named here each run under
     a lock of their own, not the device's lock."""

@@ -28,6 +28,7 @@ from pydantic import (
 from labflow import yamlsafe
 from labflow.errors import StageError
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
+from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import HasAddresses
 
 # ``${device.key}`` in a device's params: ``key`` of an earlier device's ``addresses``.
@@ -337,8 +338,8 @@ def _check_plugin(
     except UnknownPluginError as exc:
         key = path + (("stage",) if kind == "stage" else ("plugin",))
         raise loaded.error(key, str(exc)) from None
-    params_model = getattr(factory, "Params", None)
-    if isinstance(params_model, type) and issubclass(params_model, BaseModel):
+    params_model = plugin_params_model(factory)
+    if params_model is not None:
         try:
             params_model.model_validate(params)
         except ValidationError as exc:
@@ -434,8 +435,8 @@ def json_schema(plugins: Registry | None = None) -> dict[str, Any]:
         defs[spec]["properties"][key]["enum"] = names
         branches = []
         for name in names:
-            params_model = getattr(plugins.get(kind, name), "Params", None)
-            if not (isinstance(params_model, type) and issubclass(params_model, BaseModel)):
+            params_model = plugin_params_model(plugins.get(kind, name))
+            if params_model is None:
                 continue
             ref = f"{kind}.{name}"
             try:

@@ -38,6 +38,7 @@ from labflow.protocols import (
     Openable,
     RunInfo,
     Sink,
+    StageContext,
 )
 from labflow.recipe import resolve_addresses
 from labflow.store import Store
@@ -309,7 +310,7 @@ class Engine:
     async def _run_stage(
         self, node: StageNode, inbox: asyncio.Queue[Any] | None, outbox: asyncio.Queue[Any] | None
     ) -> None:
-        ctx = EngineContext(self, node, outbox)
+        ctx: StageContext = EngineContext(self, node, outbox)  # (mypy checks it conforms)
 
         async def emit(item: Any) -> None:
             if outbox is not None:

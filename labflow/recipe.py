@@ -12,6 +12,7 @@ import hashlib
 import re
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,8 +26,11 @@ from pydantic import (
 )
 
 from labflow import yamlsafe
+from labflow.errors import StageError
 from labflow.filmids import film_id
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
+from labflow.plugins import params_model as plugin_params_model
+from labflow.protocols import HasAddresses
 
 # ``${device.key}`` in a device's params: ``key`` of an earlier device's ``addresses``.
 ADDRESS_REF = re.compile(r"\$\{([A-Za-z_][\w-]*)\.([\w-]+)\}")
@@ -195,6 +199,36 @@ class LoadedRecipe:
         return RecipeError(self.source, _line_for(self.lines, path), _dotted(path), message)
 
 
+# --- device addresses ------------------------------------------------------------------------
+
+
+def resolve_addresses(params: Any, devices: Mapping[str, object]) -> Any:
+    """Replace ``${device.key}`` in string params with ``devices[device].addresses[key]``.
+
+    This is how a recipe points real drivers at simulators it started in-process: the
+    simulated lab is a device declared first, and its ``addresses`` (ports, VISA resources)
+    are only known once it is open (:class:`~labflow.protocols.HasAddresses`).
+    """
+    if isinstance(params, dict):
+        return {k: resolve_addresses(v, devices) for k, v in params.items()}
+    if isinstance(params, list):
+        return [resolve_addresses(v, devices) for v in params]
+    if not isinstance(params, str):
+        return params
+
+    def lookup(match: re.Match[str]) -> str:
+        device, key = match.groups()
+        if device not in devices:
+            raise StageError(f"'{match.group(0)}': device '{device}' is not open yet")
+        opened = devices[device]
+        addresses = opened.addresses if isinstance(opened, HasAddresses) else {}
+        if key not in addresses:
+            raise StageError(f"'{match.group(0)}': device '{device}' has no address '{key}'")
+        return str(addresses[key])
+
+    return ADDRESS_REF.sub(lookup, params)
+
+
 def _dotted(loc: tuple[str | int, ...]) -> str:
     out = ""
     for part in loc:
@@ -326,8 +360,8 @@ def _check_plugin(
     except UnknownPluginError as exc:
         key = path + (("stage",) if kind == "stage" else ("plugin",))
         raise loaded.error(key, str(exc)) from None
-    params_model = getattr(factory, "Params", None)
-    if isinstance(params_model, type) and issubclass(params_model, BaseModel):
+    params_model = plugin_params_model(factory)
+    if params_model is not None:
         try:
             params_model.model_validate(params)
         except ValidationError as exc:
@@ -423,8 +457,8 @@ def json_schema(plugins: Registry | None = None) -> dict[str, Any]:
         defs[spec]["properties"][key]["enum"] = names
         branches = []
         for name in names:
-            params_model = getattr(plugins.get(kind, name), "Params", None)
-            if not (isinstance(params_model, type) and issubclass(params_model, BaseModel)):
+            params_model = plugin_params_model(plugins.get(kind, name))
+            if params_model is None:
                 continue
             ref = f"{kind}.{name}"
             try:

@@ -13,6 +13,7 @@ import asyncio
 import json
 import logging
 import signal
+import sqlite3
 import sys
 import threading
 import time
@@ -22,8 +23,9 @@ from typing import Any
 from labflow import clock as clocks
 from labflow import recipe as recipes
 from labflow.engine import Engine, Outcome, State, compile_recipe
-from labflow.errors import UsageError
+from labflow.errors import RunAlreadyFinished, UsageError
 from labflow.progress import Progress
+from labflow.store import DB_NAME, damaged
 
 EXIT_STOPPED = 3
 
@@ -107,7 +109,13 @@ def main(args: argparse.Namespace) -> int:
         force=args.force,
         progress=Progress(),
     )
-    outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+    try:
+        outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+    except RunAlreadyFinished as done:
+        print(f"labflow: {done}")
+        return 0
+    except sqlite3.DatabaseError as exc:
+        raise damaged(run_dir / DB_NAME, exc) or exc from None
     write_summary(run_dir, outcome.summary)
     print_result(run_dir, outcome)
     if outcome.state is State.FAILED:
@@ -157,14 +165,16 @@ async def _prompt(engine: Engine) -> str:
             text = input("labflow: paused, contact made safe. [r]esume or [s]top? ")
         except EOFError:
             text = "s"
-        if not answer.done():
-            loop.call_soon_threadsafe(
-                lambda: answer.done() or answer.set_result(text.strip().lower())
-            )
+        def give() -> None:
+            if not answer.done():
+                answer.set_result(text.strip().lower())
+
+        loop.call_soon_threadsafe(give)
 
     threading.Thread(target=read, daemon=True).start()
     stop_wait = asyncio.ensure_future(engine.wait_stop())
-    done, _ = await asyncio.wait({answer, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+    waiting: set[asyncio.Future[Any]] = {answer, stop_wait}
+    done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
     stop_wait.cancel()
     if answer in done and answer.result().startswith("r"):
         return "resume"

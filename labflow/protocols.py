@@ -16,6 +16,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from labflow.geometry import PixelFrame, Pose, Region
+from labflow.segmentation import Segmentation
 
 Status = Literal["measured", "flagged", "skipped", "failed"]
 FieldType = Literal["float", "int", "bool", "str"]
@@ -219,9 +220,13 @@ class SlideHandler(Protocol):
 
 @runtime_checkable
 class Segmenter(Protocol):
-    """Finds films in an image."""
+    """Finds films in a camera frame: a BGR uint8 array whose scale is about ``px_per_mm``.
 
-    def segment(self, image: np.ndarray) -> list[Film]: ...
+    The result is in the frame's own pixels (see :mod:`labflow.segmentation`); turning it into
+    films in mm, with regions, crops and layout names, is the same for every segmenter.
+    """
+
+    def find(self, image: np.ndarray, px_per_mm: float) -> Segmentation: ...
 
 
 @runtime_checkable

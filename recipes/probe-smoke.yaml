@@ -1,7 +1,7 @@
 # Four-point probe smoke test on the simulated lab: three hand-placed poses on three films
 # (low, middle and high iodide fraction), then one pose deliberately off its film, which must
 # come out skipped, never with a G_ph. Film outlines come from the simulator's truth
-# (segmenter `sim-truth`, simulation only) until vision lands.
+# (`sim-truth`, simulation only) until vision lands.
 name: probe-smoke
 description: fourpoint at hand-placed poses on the simulated lab
 seed: 0
@@ -29,7 +29,7 @@ pipeline:
   - stage: hand-poses
     devices: {lab: lab}
     params:
-      segmenter: sim-truth
+      films: sim-truth
       poses:
         - {film: A1, dx_mm: 0.0, dy_mm: 0.0, theta_deg: 10}
         - {film: C4, dx_mm: 0.3, dy_mm: -0.2, theta_deg: 25}

@@ -26,7 +26,7 @@ pipeline:
   - stage: hand-poses
     devices: {lab: lab}
     params:
-      segmenter: sim-truth
+      films: sim-truth
       poses:
         - {film: A1, dx_mm: 0.0, dy_mm: 0.0, theta_deg: 10}
         - {film: C4, dx_mm: 0.3, dy_mm: -0.2, theta_deg: 25}

@@ -1,8 +1,8 @@
 """The four-point-probe end effector: photocurrent and photoconductance.
 
 * end effector ``fourpoint`` (:class:`labflow_fourpoint.effector.FourPointProbe`);
-* segmenter ``sim-truth`` (simulation only: film outlines from the simulated slide);
-* stage ``hand-poses`` (a plan of hand-placed poses, for smoke recipes and bring-up);
+* stage ``hand-poses`` (a plan of hand-placed poses, for smoke recipes and bring-up), on films
+  from ``sim-truth`` (simulation only: film outlines from the simulated slide);
 * benchmark ``measure`` (time per contact, point-by-point against buffered sweeps);
 * benchmark ``campaign`` (the paper's procedure against labflow's under the timing model, the
   campaign recipe's wall time and memory).
@@ -22,13 +22,6 @@ def labflow_register_end_effectors() -> dict[str, Any]:
     from labflow_fourpoint.effector import FourPointProbe
 
     return {"fourpoint": FourPointProbe}
-
-
-@hookimpl
-def labflow_register_segmenters() -> dict[str, Any]:
-    from labflow_fourpoint.simtruth import SimTruthSegmenter
-
-    return {"sim-truth": SimTruthSegmenter}
 
 
 @hookimpl

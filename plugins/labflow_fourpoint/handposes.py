@@ -1,20 +1,22 @@
 """``hand-poses``: a source stage emitting a plan of hand-placed contact poses.
 
-Films come from a segmenter (``sim-truth`` by default, bound to the stage's ``lab`` device);
-each pose is placed by hand relative to its film's centroid. Poses are visited in the order
-given, and are NOT checked here: the measure stage and the end effector judge each one with the
-core contact check, so a deliberately bad pose comes out skipped with its reason.
+Films come from ``sim-truth`` (the simulated slide's exact outlines, read from the stage's
+``lab`` device; see :mod:`labflow_fourpoint.simtruth`); each pose is placed by hand relative
+to its film's centroid. Poses are visited in the order given, and are NOT checked here: the
+measure stage and the end effector judge each one with the core contact check, so a
+deliberately bad pose comes out skipped with its reason.
 """
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from labflow.geometry import Pose
 from labflow.protocols import FilmSet, Plan, Target
+from labflow_fourpoint.simtruth import SimTruthFilms
 
 
 class HandPose(BaseModel):
@@ -28,7 +30,10 @@ class HandPose(BaseModel):
 class HandPosesParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     poses: list[HandPose] = Field(min_length=1, description="contacts, in visiting order")
-    segmenter: str = Field("sim-truth", description="registered segmenter giving the films")
+    films: Literal["sim-truth"] = Field(
+        "sim-truth", validation_alias=AliasChoices("films", "segmenter"),
+        description="where the films come from: 'sim-truth', the simulated slide's outlines "
+        "(also accepted under its old name 'segmenter')")
     start: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="x, y, yaw")
 
 
@@ -40,7 +45,7 @@ class HandPoses:
 
     def describe(self, graph: Any) -> str:
         films = len({p.film for p in self.p.poses})
-        return f"{len(self.p.poses)} hand-placed poses on {films} films ({self.p.segmenter})"
+        return f"{len(self.p.poses)} hand-placed poses on {films} films ({self.p.films})"
 
     def estimate_s(self, graph: Any) -> float:
         graph.planned_contacts = len(self.p.poses)
@@ -49,12 +54,9 @@ class HandPoses:
     async def run(
         self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Callable[[Any], Awaitable[None]]
     ) -> None:
-        segmenter = ctx.registry.get("segmenter", self.p.segmenter)()
-        if hasattr(segmenter, "bind"):
-            segmenter.bind(ctx.device("lab"))
-        camera = ctx.devices.get("camera")
-        image = await camera.capture() if camera is not None else None
-        films = segmenter.segment(image)
+        source = SimTruthFilms()
+        source.bind(ctx.device("lab"))
+        films = source.films()
         by_id = {f.id: f for f in films}
         unknown = sorted({p.film for p in self.p.poses} - set(by_id))
         if unknown:

@@ -1,8 +1,10 @@
-"""``sim-truth``: a segmenter for SIMULATION ONLY, reading film outlines from the simulator.
+"""``sim-truth``: films for SIMULATION ONLY, read from the simulator's slide.
 
-It ignores the image and returns the simulated slide's exact film polygons (robot frame), so
-measurement recipes can run before vision exists, and tests can score vision against it. On a
-real bench there is no truth to read: binding it to anything but a simulated lab fails.
+It takes no image: it returns the simulated slide's exact film polygons (robot frame), so
+measurement recipes can run before vision exists, and tests can score vision against it. It is
+not a segmenter (a segmenter finds films in a camera frame, ``labflow.protocols.Segmenter``);
+the ``hand-poses`` stage is what uses it. On a real bench there is no truth to read: binding
+it to anything but a simulated lab fails.
 """
 
 from __future__ import annotations
@@ -12,9 +14,9 @@ from typing import Any
 from labflow.protocols import Film
 
 
-class SimTruthSegmenter:
+class SimTruthFilms:
     """``bind(lab)`` to an in-process simulated lab (anything with a ``slide``), then
-    ``segment(image)`` returns that slide's films."""
+    ``films()`` returns that slide's films."""
 
     simulation_only = True
 
@@ -29,7 +31,7 @@ class SimTruthSegmenter:
             )
         self.lab = lab
 
-    def segment(self, image: Any = None) -> list[Film]:
+    def films(self) -> list[Film]:
         if self.lab is None:
             raise ValueError("sim-truth has no simulated lab bound (give the stage a 'lab')")
         return list(self.lab.slide.film_set().films)

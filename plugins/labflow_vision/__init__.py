@@ -6,8 +6,9 @@ correction), ``pairs`` (taught point pairs), ``rectify`` (pixel maps, rectified 
 (films to the recipe's drop positions), ``pipeline`` (image to named films), ``camera``
 (OpenCV cameras), ``stages`` (capture, rectify, segment), ``cli`` and ``bench``.
 
-Segmenters are a plugin kind: ``factory(**params)`` returns an object with
-``find(image: BGR uint8 array, px_per_mm: float) -> segment.Segmentation``. Everything after
+Segmenters are a plugin kind: ``factory(**params)`` returns a ``labflow.protocols.Segmenter``,
+``find(image: BGR uint8 array, px_per_mm: float) -> labflow.segmentation.Segmentation``
+(types in the core, so a segmenter plugin needs nothing from this one). Everything after
 that (films in mm, crops, layout names) is shared, so a learned segmenter only has to find
 masks; it should load user-supplied weights, since nothing is downloaded at run time.
 """

@@ -25,8 +25,8 @@ import numpy as np
 
 from labflow.geometry import MaskRegion, PixelFrame
 from labflow.protocols import Film
+from labflow.segmentation import EDGE_LEVEL, Segmentation, SoftMask
 from labflow_vision.rectify import PixelMap, grid_to_px
-from labflow_vision.segment import EDGE_LEVEL, Segmentation, SoftMask
 
 CROP_PX = 200
 CROP_MM_PER_PX = 0.117

@@ -28,15 +28,15 @@ distance-transform watershed, size and shape filters, and a sub-pixel edge per f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from labflow.segmentation import EDGE_LEVEL, Segmentation, SoftMask
+
 WORK_PX_PER_MM = 7.0  # the detection scale: 3.5 px across the narrowest gap between films
 MODE_TILE_MM = 6.0  # first background: the glass colour's mode on this grid (2x windows)
 BACKGROUND_SIGMA_MM = 2.5  # masked background passes: follow glare and vignetting
-EDGE_LEVEL = 0.5  # the score's crossing that is the film's edge
 RIM_BAND_PX = (1.5, 3.5)  # where, inside the edge, a film's own colour is read (full res)
 LEVEL_STEPS = (1.0, 1.6, 2.6, 4.2)  # detection levels tried inside blobs that are no drop
 
@@ -52,40 +52,6 @@ class ClassicalParams(BaseModel):
     threshold: float = Field(3.5, gt=0, description="detection level, x the contrast noise")
     min_contrast: float = Field(
         0.12, ge=0, description="detection floor: above smooth background residue (glare)")
-
-
-@dataclass
-class SoftMask:
-    """One film's edge score on a window of the image; the film is where ``score > 0.5``.
-
-    ``score`` is 1 inside, 0 outside and linear across the edge, so it can be resampled
-    (rectified, cropped) and thresholded again without moving the edge.
-    """
-
-    y0: int
-    x0: int
-    score: np.ndarray  # float32 (h, w)
-
-    @property
-    def mask(self) -> np.ndarray:
-        return self.score > EDGE_LEVEL
-
-    @property
-    def window(self) -> tuple[slice, slice]:
-        h, w = self.score.shape
-        return slice(self.y0, self.y0 + h), slice(self.x0, self.x0 + w)
-
-
-@dataclass
-class Segmentation:
-    """What a segmenter found: labels in the image's pixel frame and a soft mask per film."""
-
-    labels: np.ndarray  # uint16 (H, W): 0 background, i + 1 = films[i]
-    films: list[SoftMask]
-    warnings: list[str] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.films)
 
 
 def _ellipse(radius: int) -> np.ndarray:
@@ -149,7 +115,7 @@ class ClassicalSegmenter:
     def __init__(self, **params: object) -> None:
         self.params = ClassicalParams.model_validate(params)
 
-    # --- the plugin-kind contract ---------------------------------------------------------
+    # --- the segmenter contract (labflow.protocols.Segmenter) ------------------------------
 
     def find(self, image: np.ndarray, px_per_mm: float) -> Segmentation:
         """Segment a BGR uint8 frame whose scale is about ``px_per_mm``."""
@@ -183,20 +149,6 @@ class ClassicalSegmenter:
         if not films:
             warnings.append("no films found")
         return Segmentation(labels, films, warnings)
-
-    def segment(self, image: np.ndarray, frame: object = None) -> list:
-        """Films in the robot frame (the core ``Segmenter`` protocol); see ``films.make_films``.
-
-        ``frame`` maps pixels to mm (a ``PixelFrame`` or a ``Calibration``); without one the
-        films are in pixel units.
-        """
-        from labflow.geometry import PixelFrame
-        from labflow_vision.films import make_films
-        from labflow_vision.rectify import local_scale
-
-        pixel_map = frame or PixelFrame()
-        seg = self.find(image, 1.0 / local_scale(pixel_map, image.shape))
-        return make_films(seg, pixel_map)
 
     # --- steps ----------------------------------------------------------------------------
 

@@ -121,11 +121,21 @@ def test_no_films_is_an_empty_result_with_a_warning(camera):
         assert len(seg) == 0 and any(word in w for w in seg.warnings)
 
 
-def test_the_core_segmenter_protocol_gives_films_in_mm(frame, sim_calibration, slide):
+def test_every_registered_segmenter_keeps_the_one_core_contract():
+    from labflow.plugins import get_registry
     from labflow.protocols import Segmenter
 
-    assert isinstance(SEGMENTER, Segmenter)
-    films = SEGMENTER.segment(frame, sim_calibration)
+    registry = get_registry()
+    names = registry.names("segmenter")
+    assert "classical" in names
+    for name in names:
+        assert isinstance(registry.get("segmenter", name)(), Segmenter), name
+
+
+def test_the_core_segmenter_contract_gives_films_in_mm(frame, sim_calibration, slide):
+    from labflow_vision.pipeline import find_films
+
+    films = find_films(frame, sim_calibration, SEGMENTER).films
     assert len(films) == len(slide.films)
     centres = np.array([f.outline.vertices.mean(0) for f in slide.films])
     for film in films:

@@ -276,19 +276,28 @@ class MaskRegion:
 
 @dataclass(frozen=True)
 class ContactRules:
-    """What makes a contact valid. Lengths in mm; DESIGN.md defaults."""
+    """What makes a contact valid. Lengths in mm; DESIGN.md defaults.
 
-    probe_length: float = 4.5
+    ``contact_length`` is the contact segment: a probe's outer tip to outer tip, a stylus's
+    reported stroke.
+    """
+
+    contact_length: float = 4.5
     edge_clearance: float = 0.5
     min_separation: float = 0.5
     yaw_min_deg: float = 0.0
     yaw_max_deg: float = 44.0
 
+    @property
+    def probe_length(self) -> float:
+        """The old name of :attr:`contact_length` (deprecated; kept for existing callers)."""
+        return self.contact_length
+
     def in_units(self, units_per_mm: float) -> ContactRules:
         """The same rules with lengths expressed in another unit (e.g. pixels)."""
         return replace(
             self,
-            probe_length=self.probe_length * units_per_mm,
+            contact_length=self.contact_length * units_per_mm,
             edge_clearance=self.edge_clearance * units_per_mm,
             min_separation=self.min_separation * units_per_mm,
         )
@@ -324,14 +333,14 @@ def check_contact(
     lo, hi = rules.yaw_min_deg, rules.yaw_max_deg
     if not (lo - _EPS <= pose.theta_deg <= hi + _EPS):
         return Verdict(False, f"yaw {pose.theta_deg:.1f} deg outside [{lo:g}, {hi:g}]")
-    a, b = pose.endpoints(rules.probe_length)
+    a, b = pose.endpoints(rules.contact_length)
     clear = region.clearance(a, b)
     if clear < 0:
         return Verdict(False, "contact leaves the film")
     if clear < rules.edge_clearance - _EPS:
         return Verdict(False, f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})")
     if others:
-        ends = [o.endpoints(rules.probe_length) for o in others]
+        ends = [o.endpoints(rules.contact_length) for o in others]
         starts, stops = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
         gaps = segment_distance(a, b, starts, stops)
         close = np.flatnonzero(gaps < rules.min_separation - _EPS)

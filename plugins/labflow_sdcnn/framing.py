@@ -128,11 +128,11 @@ def frame_mask(
     # The signed distance is the core region's own field, read at the canonical pixel centres
     # (its exact transform is reproducible; OpenCV's differs by ~1e-6 px from run to run).
     centres = (np.arange(GRID) + 0.5) / scale - 0.5
-    reach = 0.5 * rules.probe_length + rules.edge_clearance
+    reach = 0.5 * rules.contact_length + rules.edge_clearance
     sdf_mm = np.maximum(region.signed_distance_grid(sx + centres, sy + centres),
                         -reach / mm_per_px) * mm_per_px
 
-    probe_px = rules.probe_length / mm_per_px * scale
+    probe_px = rules.contact_length / mm_per_px * scale
     clear_px = rules.edge_clearance / mm_per_px * scale
     sep_px = rules.min_separation / mm_per_px * scale
     # Where a contact may lie: at least the clearance (plus a resampling margin) inside.

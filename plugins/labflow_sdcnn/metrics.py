@@ -70,7 +70,7 @@ def score_film(
     return FilmScore(
         k=k,
         valid=len(valid),
-        coverage=hull_coverage(valid, px_rules.probe_length, area),
+        coverage=hull_coverage(valid, px_rules.contact_length, area),
         angular_var=float(np.var(angles)) if len(angles) > 1 else 0.0,
     )
 

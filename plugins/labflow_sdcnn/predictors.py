@@ -119,7 +119,7 @@ class BasePredictor:
         if len(poses) < k:
             area = f.area_px * self.mm_per_px**2
             notes.append(f"only {len(poses)} of {k} contacts fit on this film "
-                         f"({area:.1f} mm^2, probe {self.rules.probe_length:g} mm)")
+                         f"({area:.1f} mm^2, probe {self.rules.contact_length:g} mm)")
         return FilmPrediction(raw, poses, notes)
 
 

@@ -33,7 +33,7 @@ def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: 
     cand = np.column_stack([np.repeat(pts, len(yaws), 0), np.tile(yaws, len(pts))])
     t = np.radians(cand[:, 2])
     direction = np.column_stack([np.cos(t), np.sin(t)])
-    along = np.linspace(-0.5, 0.5, _SAMPLES) * rules.probe_length
+    along = np.linspace(-0.5, 0.5, _SAMPLES) * rules.contact_length
     samples = cand[:, None, :2] + along[None, :, None] * direction[:, None, :]
     clear = region.signed_distance(samples).min(1)
     ok = clear >= rules.edge_clearance
@@ -45,10 +45,10 @@ def _far_enough(cand: np.ndarray, accepted: Sequence[Pose], rules: ContactRules)
     if not accepted or len(cand) == 0:
         return keep
     t = np.radians(cand[:, 2])
-    half = 0.5 * rules.probe_length * np.column_stack([np.cos(t), np.sin(t)])
+    half = 0.5 * rules.contact_length * np.column_stack([np.cos(t), np.sin(t)])
     a, b = cand[:, :2] - half, cand[:, :2] + half
     for other in accepted:
-        oa, ob = other.endpoints(rules.probe_length)
+        oa, ob = other.endpoints(rules.contact_length)
         keep &= segment_distance(a, b, oa[None], ob[None]) >= rules.min_separation
     return keep
 
@@ -80,7 +80,7 @@ def repair(
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
     step = max(1.0, rules.min_separation / 2)
-    tip = 0.5 * rules.probe_length * math.pi / 180.0  # tip travel per degree of yaw
+    tip = 0.5 * rules.contact_length * math.pi / 180.0  # tip travel per degree of yaw
     for pose in poses:
         if pose.is_finite() and check_contact(pose, region, accepted, rules):
             accepted.append(pose)

@@ -117,7 +117,7 @@ def label_film(f, region, px_rules, k: int, n: int, seed: int, index: int, loss)
     yaw = sets[..., 2].double().numpy()
     # A set can only pass if points along its segments clear the edge: a cheap necessary
     # condition (with half a pixel to spare), so the core check runs on few sets.
-    ends = 0.5 * px_rules.probe_length * np.stack([np.cos(np.radians(yaw)),
+    ends = 0.5 * px_rules.contact_length * np.stack([np.cos(np.radians(yaw)),
                                                    np.sin(np.radians(yaw))], -1)
     along = np.linspace(-1.0, 1.0, _SAMPLES)[:, None]
     points = xy[..., None, :] + along * ends[..., None, :]  # (n, k, samples, 2)

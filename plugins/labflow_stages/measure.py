@@ -82,7 +82,7 @@ class MeasureStage:
             batch=plan.batch,
             targets=targets,
             start=plan.start,
-            contact_mm=rules.probe_length if rules else None,
+            contact_mm=rules.contact_length if rules else None,
             stage="measure",
         )
         accepted: dict[str, list[Pose]] = {}

@@ -62,7 +62,7 @@ def test_concave_dent_is_respected():
     crossing_notch = check_contact(Pose(5, 6, 0), u)  # midpoint in the notch: outside
     assert not crossing_notch.ok
     # Both ends inside the arms, middle crossing the notch: still invalid.
-    assert not check_contact(Pose(5, 6, 0), u, rules=ContactRules(probe_length=8.0)).ok
+    assert not check_contact(Pose(5, 6, 0), u, rules=ContactRules(contact_length=8.0)).ok
 
 
 def test_separation_between_contacts():
@@ -105,8 +105,8 @@ def test_mask_region_agrees_with_the_polygon_it_rasterises():
     disagree = 0
     for _ in range(300):
         pose = Pose(c + rng.uniform(-30, 30), c + rng.uniform(-30, 30), rng.uniform(0, 44))
-        a = mask_region.clearance(*pose.endpoints(rules.probe_length))
-        b = poly.clearance(*pose.endpoints(rules.probe_length))
+        a = mask_region.clearance(*pose.endpoints(rules.contact_length))
+        b = poly.clearance(*pose.endpoints(rules.contact_length))
         if b >= 0:  # inside: the distances agree within the rasterisation
             assert a == pytest.approx(b, abs=0.75)
         else:  # partly outside: both say so (a negative value's size is not specified)
@@ -128,7 +128,7 @@ def test_mask_region_in_a_frame_works_in_mm():
 
 def test_rules_scale_to_pixels():
     px = ContactRules().in_units(1 / 0.117)
-    assert px.probe_length == pytest.approx(4.5 / 0.117)
+    assert px.contact_length == pytest.approx(4.5 / 0.117)
     assert px.yaw_max_deg == 44.0
 
 

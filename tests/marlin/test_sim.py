@@ -128,7 +128,7 @@ def contact_pose(film: Any) -> Pose | None:
             for dy in (-0.6, 0.0, 0.6):
                 pose = Pose(film.centroid[0] + dx, film.centroid[1] + dy, float(yaw))
                 verdict = check_contact(pose, film.region, rules=rules)
-                clearance = film.region.clearance(*pose.endpoints(rules.probe_length))
+                clearance = film.region.clearance(*pose.endpoints(rules.contact_length))
                 if verdict and (best is None or clearance > best[0]):
                     best = (clearance, pose)
     return best[1] if best else None

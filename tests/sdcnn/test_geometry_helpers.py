@@ -25,7 +25,7 @@ def test_framing_maps_back_and_forth_and_keeps_the_scale():
     assert np.allclose(f.to_input(f.to_canonical(pts)), pts)
     centre = f.to_canonical(np.array([120.0, 80.0]))
     assert np.allclose(centre, (GRID - 1) / 2, atol=1.0)  # the film sits in the middle
-    assert f.probe_px == pytest.approx(RULES.probe_length / MM_PER_PX * f.scale)
+    assert f.probe_px == pytest.approx(RULES.contact_length / MM_PER_PX * f.scale)
     # Occupancy is 1 inside, 0 far outside; the prior is highest in the middle.
     assert f.image[0, 32, 32] == 1.0 and f.image[0, 0, 0] == 0.0
     assert f.prior.max() == f.prior[14:18, 14:18].max() and f.prior[0, 0] == 0.0

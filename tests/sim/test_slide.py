@@ -273,7 +273,7 @@ def test_valid_contacts_by_the_core_check_always_close_the_circuit(slide):
             if not check_contact(pose, region, rules=rules):
                 continue
             checked += 1
-            a, b = pose.endpoints(rules.probe_length)
+            a, b = pose.endpoints(rules.contact_length)
             assert slide.segment_on_film(a, b, f.id, clearance_mm=0.5)
             closed += slide.conductance_along(a, b)[1] > 0
     assert checked > 100 and closed == checked

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from labflow import yamlsafe
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
+from labflow.roles import role_problems
 
 
 class RecipeError(ValueError):
@@ -343,6 +344,8 @@ def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecip
     for i, label in enumerate(labels):
         if label in labels[:i]:
             raise loaded.error(("pipeline", i), f"two stages are labelled '{label}'; name one")
+    for problem in role_problems(loaded, registry):  # each role's device can do its part
+        raise problem
     return loaded
 
 

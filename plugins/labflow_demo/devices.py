@@ -29,6 +29,11 @@ class DemoMeter:
         self.rng = np.random.default_rng(seed)
 
     @staticmethod
+    def estimate_read_s(params: MeterParams) -> float:
+        """Modelled seconds per reading (for dry runs)."""
+        return params.latency_s
+
+    @staticmethod
     def field(x: float, y: float) -> float:
         return 1.0 + 0.5 * math.sin(x / 15.0) * math.cos(y / 11.0)
 
@@ -57,12 +62,16 @@ class DemoStage:
         yaw_speed_deg_s: float = 90.0,
         yaw_accel_deg_s2: float = 360.0,
     ) -> None:
-        self.model = MotionModel(
-            xy=AxisLimits(speed_mm_s, accel_mm_s2),
-            yaw=AxisLimits(yaw_speed_deg_s, yaw_accel_deg_s2),
-        )
+        self.model = _model(speed_mm_s, accel_mm_s2, yaw_speed_deg_s, yaw_accel_deg_s2)
         self.pose = Pose(0.0, 0.0, 0.0)
         self.moves = 0
+
+    @staticmethod
+    def estimate_move_s(params: StageParams, a: Pose, b: Pose) -> float:
+        """Modelled seconds for a move from ``a`` to ``b`` (for dry runs)."""
+        model = _model(params.speed_mm_s, params.accel_mm_s2, params.yaw_speed_deg_s,
+                       params.yaw_accel_deg_s2)
+        return model.move_time(a, b)
 
     async def home(self) -> None:
         await self.move_to(Pose(0.0, 0.0, 0.0))
@@ -77,3 +86,7 @@ class DemoStage:
 
     async def stop(self) -> None:
         return None
+
+
+def _model(speed: float, accel: float, yaw_speed: float, yaw_accel: float) -> MotionModel:
+    return MotionModel(xy=AxisLimits(speed, accel), yaw=AxisLimits(yaw_speed, yaw_accel))

@@ -18,11 +18,22 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AliasChoices, Field
 
 from labflow import clock as clocks
-from labflow.geometry import ContactRules, Pose, check_contact
-from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema
+from labflow.effector import ContactEffector, ContactParams, Lap, device_estimate
+from labflow.geometry import Pose
+from labflow.protocols import (
+    ArraySpec,
+    Contact,
+    ContactMotion,
+    FieldSpec,
+    Film,
+    Light,
+    Measurement,
+    MeasurementSchema,
+    SourceMeter,
+)
 from labflow_fourpoint.analysis import QualityLimits, photoconductance
 
 log = logging.getLogger("labflow.fourpoint")
@@ -31,8 +42,7 @@ PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "dark_sweep", "led
           "lit_sweep", "safe", "decay_in_contact", "lift")
 
 
-class FourPointParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FourPointParams(ContactParams):
     v_start: float = Field(-40.0, ge=-210, le=210, description="first sweep voltage")
     v_stop: float = Field(40.0, ge=-210, le=210, description="last sweep voltage")
     points: int = Field(40, ge=3, le=2500, description="voltages per sweep")
@@ -43,11 +53,9 @@ class FourPointParams(BaseModel):
         None, min_length=1, description="LED channels to light (default: all the board has)"
     )
     level: float = Field(1.0, gt=0, le=1, description="LED level while lit")
-    probe_mm: float = Field(4.5, gt=0, description="outer tip to outer tip")
-    edge_clearance_mm: float = Field(0.5, ge=0)
-    min_separation_mm: float = Field(0.5, ge=0)
-    yaw_min_deg: float = 0.0
-    yaw_max_deg: float = 44.0
+    contact_mm: float = Field(
+        4.5, gt=0, validation_alias=AliasChoices("contact_mm", "probe_mm"),
+        description="outer tip to outer tip ('probe_mm', its old name, is accepted too)")
     noise_floor_A: float = Field(1e-10, gt=0, description="current indistinguishable from none")
     min_r2: float = Field(0.98, ge=0, le=1, description="worse line fits flag a poor contact")
     verify_bias_V: float | None = Field(
@@ -85,10 +93,15 @@ async def run_sweep(meter: Any, voltages: np.ndarray, mode: str | None) -> Sweep
     return Sweep(np.asarray(voltages, float), np.asarray(await meter.sweep(voltages), float))
 
 
-class FourPointProbe:
+class FourPointProbe(ContactEffector):
     """``factory(devices, **params)``: roles ``motion`` (ContactMotion), ``meter``, ``light``."""
 
+    name = "fourpoint"
     Params = FourPointParams
+    roles = {"motion": ContactMotion, "meter": SourceMeter, "light": Light}
+    # A fault mid-contact is left to make_safe, which makes the source safe before it lifts.
+    lift_after_fault = False
+
     schema = MeasurementSchema(
         fields={
             "g_ph_S": FieldSpec("float", "S", "photoconductance: slope of I_light - I_dark vs V"),
@@ -106,51 +119,31 @@ class FourPointProbe:
     )
 
     def __init__(self, devices: dict[str, Any], **params: Any) -> None:
-        p = FourPointParams(**params)
-        missing = [r for r in ("motion", "meter", "light") if r not in devices]
-        if missing:
-            raise ValueError(f"fourpoint needs devices for roles: {', '.join(missing)}")
-        self.p = p
-        self.motion, self.meter, self.light = devices["motion"], devices["meter"], devices["light"]
+        super().__init__(devices, **params)
+        p = self.p
+        self.meter, self.light = devices["meter"], devices["light"]
         self.voltages = np.linspace(p.v_start, p.v_stop, p.points)
-        self.rules = ContactRules(
-            p.probe_mm, p.edge_clearance_mm, p.min_separation_mm, p.yaw_min_deg, p.yaw_max_deg
-        )
         self.limits = QualityLimits(p.noise_floor_A, p.min_r2)
-        self.timing: dict[str, float] = {}  # seconds per phase of the last contact (modelled)
         self.history: deque[dict[str, float]] = deque(maxlen=10_000)  # for `bench measure`
 
     # -- estimates for dry runs --
 
-    @staticmethod
-    def estimate_contact_s(graph: Any) -> float:
-        """Modelled seconds per contact: two sweeps, the LED settle, the contact settle, Z down
-        and up, a short move (5 mm with a 20 degree turn, typical between neighbouring
-        contacts)."""
-        from labflow.kinematics import MotionModel
-
-        recipe = graph.recipe
-        p = FourPointParams.model_validate(recipe.effector.params)
-        meter = _device_params(recipe, "meter")
-        light = _device_params(recipe, "light")
-        # 50 Hz mains, the slower case: the instrument's own frequency is only known once open.
-        # Autozero doubles the conversions (the timing model in docs/simulator.md).
-        reading = 2 * meter.get("nplc", 1.0) / 50.0 + meter.get("source_delay_s", 0.25) + 0.002
-        model = MotionModel()
-        move = model.move_time(Pose(0, 0, 0), Pose(5.0, 0, 20.0))
-        z = 2 * model.z_time(2.0)
-        settle = light.get("settle_s", 1.0) + p.contact_settle_s
-        return 2 * p.points * reading + settle + move + z
+    @classmethod
+    def estimate_in_contact_s(cls, graph: Any, params: Any) -> float | None:
+        """Two sweeps (the meter's estimate), the LEDs' settle (the board's) and the contact
+        settle."""
+        sweep = device_estimate(graph, "meter", "estimate_sweep_s", params.points)
+        settle = device_estimate(graph, "light", "estimate_settle_s")
+        if sweep is None or settle is None:
+            return None
+        return 2 * sweep + settle + params.contact_settle_s
 
     # -- one contact --
 
-    async def measure(self, film: Film, pose: Pose, index: int) -> Measurement:
-        verdict = check_contact(pose, film.region, rules=self.rules)
-        if not verdict:  # never touched: stored as skipped with its reason
-            return Measurement(film.id, index, pose, "skipped", False, reason=verdict.reason)
+    async def visit(self, film: Film, pose: Pose, index: int) -> Measurement:
         for attempt in range(self.p.contact_retries + 1):
             try:
-                return await self._contact(film, pose, index)
+                return await super().visit(film, pose, index)
             except Exception as exc:
                 # A device fault mid-contact (a USB disconnect leaves the robot's position
                 # unknown): make everything safe, then the whole contact again from the move,
@@ -163,29 +156,8 @@ class FourPointProbe:
                     await self.make_safe()
         raise AssertionError("unreachable")
 
-    async def _contact(self, film: Film, pose: Pose, index: int) -> Measurement:
+    async def in_contact(self, film: Film, pose: Pose, contact: Contact, lap: Lap) -> Any:
         clock = clocks.get()
-        self.timing = {}
-        mark = clock.now()
-
-        def lap(phase: str) -> None:
-            nonlocal mark
-            now = clock.now()
-            self.timing[phase] = now - mark
-            mark = now
-
-        if getattr(self.motion, "homed", True) is False:  # a fresh or re-plugged positioner
-            await self.motion.home()
-            lap("home")
-        await self.motion.move_to(pose)
-        lap("move")
-        contact = await self._touchdown()
-        lap("touchdown")
-        if not contact.ok:
-            await self.motion.lift()
-            lap("lift")
-            reason = f"no contact: {contact.reason}" if contact.reason else "no contact"
-            return Measurement(film.id, index, pose, "failed", False, reason=reason)
         try:
             await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
             lap("contact_settle")
@@ -204,12 +176,12 @@ class FourPointProbe:
         if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
             await self.light.wait_dark()
             lap("decay_in_contact")
-        await self.motion.lift()
-        lap("lift")
-        self.history.append(dict(self.timing))
-        return self._result(film, index, pose, contact.z_mm, dark, lit)
+        return dark, lit
 
-    async def _touchdown(self) -> Any:
+    def contact_done(self) -> None:
+        self.history.append(dict(self.timing))
+
+    async def touchdown(self) -> Contact:
         """Touch down; where the positioner can retry deeper, let current decide contact."""
         if self.p.verify_bias_V is not None and _takes(self.motion.touchdown, "verify"):
             return await self.motion.touchdown(verify=self._conducts)
@@ -247,9 +219,11 @@ class FourPointProbe:
         finally:
             await self.light.off()
 
-    def _result(
-        self, film: Film, index: int, pose: Pose, z: float | None, dark: Sweep, lit: Sweep
+    def result(
+        self, film: Film, index: int, pose: Pose, contact: Contact, readings: Any
     ) -> Measurement:
+        dark, lit = readings
+        z = contact.z_mm
         fit = photoconductance(
             dark.voltage, dark.current, lit.current, self.limits, _merge(dark.flags, lit.flags)
         )
@@ -297,9 +271,3 @@ def _merge(*lists: Sequence[str]) -> list[str]:
     for flags in lists:
         out += [f for f in flags if f not in out]
     return out
-
-
-def _device_params(recipe: Any, role: str) -> dict[str, Any]:
-    name = recipe.effector.devices.get(role)
-    dev = recipe.devices.get(name) if name else None
-    return dict(dev.params) if dev else {}

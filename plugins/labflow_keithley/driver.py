@@ -50,6 +50,13 @@ class KeithleyParams(BaseModel):
     reset: bool = Field(True, description="send *RST and *CLS on open")
 
 
+def reading_s(p: KeithleyParams, line_hz: float) -> float:
+    """Modelled seconds per reading: integration (doubled by autozero), the source delay and
+    the A/D and transfer overhead (the timing model in docs/simulator.md)."""
+    integration = AUTOZERO_FACTOR * p.nplc / line_hz
+    return integration + p.source_delay_s + READING_OVERHEAD_S
+
+
 class Keithley2400:
     """A :class:`labflow.protocols.SourceMeter`: ``sweep(voltages)`` and ``make_safe()``."""
 
@@ -76,8 +83,13 @@ class Keithley2400:
         return await loop.run_in_executor(self._executor, fn, *args)
 
     def _reading_s(self) -> float:
-        integration = AUTOZERO_FACTOR * self.p.nplc / self.line_hz
-        return integration + self.p.source_delay_s + READING_OVERHEAD_S
+        return reading_s(self.p, self.line_hz)
+
+    @staticmethod
+    def estimate_sweep_s(params: KeithleyParams, points: int) -> float:
+        """Modelled seconds for a sweep of ``points`` (for dry runs: 50 Hz mains, the slower
+        case, as the instrument's own frequency is only known once it is open)."""
+        return points * reading_s(params, 50.0)
 
     def _write(self, line: str) -> None:
         self._inst.write(line)

@@ -69,6 +69,11 @@ class LedBoard:
         self.resets = 0  # times the board came back from a disconnect (and was restored)
         self._off_at: float | None = None
 
+    @staticmethod
+    def estimate_settle_s(params: LedParams) -> float:
+        """Modelled seconds from switching on to a steady light (for dry runs)."""
+        return params.settle_s
+
     # -- lifecycle --
 
     async def open(self) -> None:

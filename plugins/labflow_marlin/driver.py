@@ -140,6 +140,19 @@ class MarlinParams(BaseModel):
         return self
 
 
+# Where the surface is assumed to be, for estimates, when only a surface map gives it.
+NOMINAL_SURFACE_Z_MM = 1.0
+
+
+def motion_model(p: MarlinParams) -> MotionModel:
+    """The shared motion model at these axis limits."""
+    return MotionModel(
+        xy=AxisLimits(p.xy_speed_mm_s, p.xy_accel_mm_s2),
+        z=AxisLimits(p.z_speed_mm_s, p.z_accel_mm_s2),
+        yaw=AxisLimits(p.yaw_speed_deg_s, p.yaw_accel_deg_s2),
+    )
+
+
 class Marlin:
     """A Marlin controller moving a contact point: the ``marlin`` device plugin."""
 
@@ -147,11 +160,7 @@ class Marlin:
 
     def __init__(self, **params: Any) -> None:
         self.params = p = MarlinParams(**params)
-        self.motion_model = MotionModel(
-            xy=AxisLimits(p.xy_speed_mm_s, p.xy_accel_mm_s2),
-            z=AxisLimits(p.z_speed_mm_s, p.z_accel_mm_s2),
-            yaw=AxisLimits(p.yaw_speed_deg_s, p.yaw_accel_deg_s2),
-        )
+        self.motion_model = motion_model(p)
         self.arm = PivotArm(p.r0_mm)
         self.policy = TouchPolicy(
             clearance_mm=p.clearance_mm, overtravel_mm=p.overtravel_mm,
@@ -172,6 +181,20 @@ class Marlin:
         self._ever_homed = False
         self._motion_until = 0.0  # clock time the queued motion should end
         self._transcript = Path(p.transcript) if p.transcript else None
+
+    # -- estimates for dry runs (from the recipe's params; nothing is opened) --
+
+    @staticmethod
+    def estimate_move_s(params: MarlinParams, a: Pose, b: Pose) -> float:
+        """Modelled seconds for an XY+yaw move from ``a`` to ``b``."""
+        return motion_model(params).move_time(a, b)
+
+    @staticmethod
+    def estimate_touch_s(params: MarlinParams) -> float:
+        """Modelled seconds to lower from the travel height to the surface and lift again, at
+        the Z axis's limits (the slow final approach is not modelled)."""
+        surface = NOMINAL_SURFACE_Z_MM if params.surface_z_mm is None else params.surface_z_mm
+        return 2 * motion_model(params).z_time(params.travel_z_mm - surface)
 
     def __repr__(self) -> str:
         return f"<Marlin {self.params.port}>"

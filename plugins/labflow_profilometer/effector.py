@@ -2,7 +2,7 @@
 
 The same poses as the four-point probe (the same core contact check and rules), so a recipe
 maps thickness where photoconductance is measured. One contact: validate, move, touch down,
-one stroke scan, lift.
+one stroke scan, lift (the steps of :class:`labflow.effector.ContactEffector`).
 
 A stylus reads height, not thickness, so the stroke is longer than the contact: it runs off
 the film onto the glass at both ends, as a drop-cast step is measured by hand. The glass
@@ -13,29 +13,39 @@ local tilt), and thickness is the height above it, reported along the contact se
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from labflow import clock as clocks
-from labflow.geometry import ContactRules, Pose, check_contact
-from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema
+from labflow.effector import ContactEffector, ContactParams, Lap, device_estimate
+from labflow.geometry import Pose
+from labflow.protocols import (
+    ArraySpec,
+    Contact,
+    ContactMotion,
+    FieldSpec,
+    Film,
+    Measurement,
+    MeasurementSchema,
+)
 
 log = logging.getLogger("labflow.profilometer")
 
 
-class ProfilometerParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+@runtime_checkable
+class StrokeGauge(Protocol):
+    """A height gauge on the head that scans a stroke along the head's yaw."""
+
+    async def scan(self, length_mm: float, points: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class ProfilometerParams(ContactParams):
     contact_mm: float = Field(4.5, gt=0, description="the contact segment the profile reports")
     scan_mm: float = Field(12.0, gt=0, description="stroke, centred on the pose, across the film")
     points: int = Field(241, ge=3, le=2000, description="readings along the stroke")
     glass_margin_mm: float = Field(0.2, ge=0, description="glass samples start this far out")
     glass_window_mm: float = Field(1.5, gt=0, description="... and end this far out")
-    edge_clearance_mm: float = Field(0.5, ge=0)
-    min_separation_mm: float = Field(0.5, ge=0)
-    yaw_min_deg: float = 0.0
-    yaw_max_deg: float = 44.0
     bare_um: float = Field(1.0, ge=0, description="thinner than this reads as bare glass")
 
 
@@ -51,10 +61,13 @@ def baseline(s: np.ndarray, h: np.ndarray, glass: np.ndarray) -> tuple[np.ndarra
     return np.full_like(s, np.nan), ["no-baseline"]
 
 
-class Profilometer:
+class Profilometer(ContactEffector):
     """``factory(devices, **params)``: roles ``motion`` (ContactMotion) and ``gauge``."""
 
+    name = "profilometer"
     Params = ProfilometerParams
+    roles = {"motion": ContactMotion, "gauge": StrokeGauge}
+
     schema = MeasurementSchema(
         fields={
             "thickness_mean_um": FieldSpec("float", "um", "mean thickness along the contact"),
@@ -73,54 +86,20 @@ class Profilometer:
     )
 
     def __init__(self, devices: dict[str, Any], **params: Any) -> None:
-        p = ProfilometerParams(**params)
-        missing = [r for r in ("motion", "gauge") if r not in devices]
-        if missing:
-            raise ValueError(f"profilometer needs devices for roles: {', '.join(missing)}")
-        if p.scan_mm <= p.contact_mm:
+        super().__init__(devices, **params)
+        if self.p.scan_mm <= self.p.contact_mm:
             raise ValueError("the scan must be longer than the contact, to reach the glass")
-        self.p = p
-        self.motion, self.gauge = devices["motion"], devices["gauge"]
-        self.rules = ContactRules(
-            p.contact_mm, p.edge_clearance_mm, p.min_separation_mm, p.yaw_min_deg, p.yaw_max_deg
-        )
-        self.timing: dict[str, float] = {}
+        self.gauge = devices["gauge"]
 
-    @staticmethod
-    def estimate_contact_s(graph: Any) -> float:
-        """The stroke at the gauge's scan speed, Z down and up, and a typical short move."""
-        from labflow.kinematics import MotionModel
+    @classmethod
+    def estimate_in_contact_s(cls, graph: Any, params: Any) -> float | None:
+        """The stroke, at the gauge's scan speed (its own estimate)."""
+        return device_estimate(graph, "gauge", "estimate_scan_s", params.scan_mm)
 
-        recipe = graph.recipe
-        p = ProfilometerParams.model_validate(recipe.effector.params)
-        name = recipe.effector.devices.get("gauge")
-        gauge = dict(recipe.devices[name].params) if name in recipe.devices else {}
-        model = MotionModel()
-        move = model.move_time(Pose(0, 0, 0), Pose(5.0, 0, 20.0))
-        return p.scan_mm / gauge.get("scan_speed_mm_s", 5.0) + move + 2 * model.z_time(2.0)
-
-    async def measure(self, film: Film, pose: Pose, index: int) -> Measurement:
-        verdict = check_contact(pose, film.region, rules=self.rules)
-        if not verdict:  # never touched: stored as skipped with its reason
-            return Measurement(film.id, index, pose, "skipped", False, reason=verdict.reason)
-        clock = clocks.get()
-        t = clock.now()
-        if getattr(self.motion, "homed", True) is False:
-            await self.motion.home()
-        await self.motion.move_to(pose)
-        contact = await self.motion.touchdown()
-        self.timing = {"move_touchdown": clock.now() - t}
-        if not contact.ok:
-            await self.motion.lift()
-            reason = f"no contact: {contact.reason}" if contact.reason else "no contact"
-            return Measurement(film.id, index, pose, "failed", False, reason=reason)
-        t = clock.now()
-        try:
-            s, height = await self.gauge.scan(self.p.scan_mm, self.p.points)
-        finally:
-            await self.motion.lift()
-        self.timing["scan_lift"] = clock.now() - t
-        return self._result(film, index, pose, np.asarray(s), np.asarray(height))
+    async def in_contact(self, film: Film, pose: Pose, contact: Contact, lap: Lap) -> Any:
+        s, height = await self.gauge.scan(self.p.scan_mm, self.p.points)
+        lap("scan")
+        return np.asarray(s), np.asarray(height)
 
     def glass_mask(self, film: Film, pose: Pose, s: np.ndarray) -> np.ndarray:
         """Samples a little outside the film's outline (and not so far out as a neighbour)."""
@@ -129,9 +108,9 @@ class Profilometer:
         outside = np.array([-film.region.clearance(p, p) for p in pts])
         return (outside >= self.p.glass_margin_mm) & (outside <= self.p.glass_window_mm)
 
-    def _result(
-        self, film: Film, index: int, pose: Pose, s: np.ndarray, height_mm: np.ndarray
-    ) -> Measurement:
+    def result(self, film: Film, index: int, pose: Pose, contact: Contact,
+               readings: Any) -> Measurement:
+        s, height_mm = readings
         base, flags = baseline(s, height_mm, self.glass_mask(film, pose, s))
         above_um = (height_mm - base) * 1000.0
         on_contact = np.abs(s) <= self.p.contact_mm / 2 + 1e-9

@@ -60,6 +60,11 @@ class Gauge:
         self.range_mm = self.stroke_mm = 0.0
         self.firmware = ""
 
+    @staticmethod
+    def estimate_scan_s(params: GaugeParams, length_mm: float) -> float:
+        """Modelled seconds for a stroke of ``length_mm`` (for dry runs)."""
+        return length_mm / params.scan_speed_mm_s
+
     async def open(self) -> None:
         await self.line.open()
         reply = await self.line.request("ID?", accept=lambda r: bool(_ID.fullmatch(r)))

@@ -6,14 +6,15 @@ from __future__ import annotations
 import asyncio
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from labflow import recipe
-from labflow.engine import compile_recipe
-from labflow.geometry import Pose, PolygonRegion
+from labflow.geometry import PolygonRegion, Pose
 from labflow.kinematics import MotionModel
+from labflow.plugins import get_registry
 from labflow.protocols import Contact, Film
 from labflow_fourpoint.effector import FourPointParams, FourPointProbe
 from labflow_profilometer.effector import Profilometer
@@ -35,8 +36,11 @@ def test_a_missing_role_is_refused_when_the_effector_is_made():
         FourPointProbe({"motion": object(), "meter": object()})
 
 
-def _graph(text: str):
-    return compile_recipe(recipe.check(recipe.parse(text, "r.yaml")))
+def _estimate(text: str) -> float | None:
+    """The per-contact estimate, from what a stage graph gives it: the recipe, the registry."""
+    loaded = recipe.check(recipe.parse(text, "r.yaml"))
+    return FourPointProbe.estimate_contact_s(SimpleNamespace(recipe=loaded.recipe,
+                                                             registry=get_registry()))
 
 
 def test_the_dry_run_estimate_is_the_devices_own():
@@ -45,15 +49,31 @@ def test_the_dry_run_estimate_is_the_devices_own():
     reading = 2 * 1.0 / 50 + 0.25 + 0.002  # the Keithley's at its defaults (50 Hz, autozero)
     expected = (2 * 40 * reading + 1.0 + 0.3 + model.move_time(Pose(0, 0, 0), Pose(5, 0, 20))
                 + 2 * model.z_time(3.0 - 1.0))
-    assert _graph(text).effector_estimate_s() == pytest.approx(expected, rel=1e-12)
+    assert _estimate(text) == pytest.approx(expected, rel=1e-12)
     # The meter's own params change its part, and nothing else.
     slower = text.replace("mode: buffered}", "mode: buffered, nplc: 2}")
-    assert _graph(slower).effector_estimate_s() == pytest.approx(
+    assert _estimate(slower) == pytest.approx(
         expected + 2 * 40 * 2 * 1.0 / 50, rel=1e-12)
     # The Marlin's travel height changes the touchdown's part.
     higher = text.replace("surface_z_mm: 1.0}", "surface_z_mm: 1.0, travel_z_mm: 5.0}")
-    assert _graph(higher).effector_estimate_s() == pytest.approx(
+    assert _estimate(higher) == pytest.approx(
         expected - 2 * model.z_time(2.0) + 2 * model.z_time(4.0), rel=1e-12)
+
+
+def test_a_device_that_cannot_tell_its_time_makes_the_estimate_unknown():
+    class SilentMeter:  # a SourceMeter with no estimate_sweep_s
+        async def sweep(self, voltages): ...
+        async def make_safe(self) -> None: ...
+
+    registry = get_registry()
+
+    class Registry:
+        def get(self, kind: str, name: str):
+            return SilentMeter if name == "keithley2400" else registry.get(kind, name)
+
+    loaded = recipe.load(ROOT / "recipes" / "probe-smoke.yaml")
+    graph = SimpleNamespace(recipe=loaded.recipe, registry=Registry())
+    assert FourPointProbe.estimate_contact_s(graph) is None
 
 
 class _Head:

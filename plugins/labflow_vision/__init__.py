@@ -48,6 +48,6 @@ def labflow_register_commands() -> dict:
 
 @hookimpl
 def labflow_register_benchmarks() -> dict:
-    from labflow_vision.bench import VisionBenchmark
+    from labflow_vision.bench import benchmarks
 
-    return {"vision": VisionBenchmark()}
+    return benchmarks()

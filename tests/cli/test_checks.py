@@ -56,13 +56,21 @@ def test_an_unknown_predictor_is_named_with_its_line_and_a_suggestion(tmp_path, 
     assert "unknown pose predictor 'sdcnnn' (did you mean 'sdcnn'?)" in err
 
 
-def test_an_unknown_segmenter_of_the_hand_poses_stage_is_caught(tmp_path, capsys):
+def test_an_unknown_segmenter_of_the_segment_stage_is_caught(tmp_path, capsys):
+    text = edited("{stage: segment}", "{stage: segment, params: {segmenter: clasical}}")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'segmenter: clasical')}:" in err
+    assert "unknown segmenter 'clasical' (did you mean 'classical'?)" in err
+
+
+def test_an_unknown_film_source_of_the_hand_poses_stage_is_caught(tmp_path, capsys):
+    # hand-poses reads sim-truth, which is no segmenter; its old key 'segmenter' still works.
     text = (ROOT / "recipes" / "probe-smoke.yaml").read_text()
-    assert "segmenter: sim-truth" in text
-    text = text.replace("segmenter: sim-truth", "segmenter: sim-trut")
+    assert "films: sim-truth" in text
+    text = text.replace("films: sim-truth", "segmenter: sim-trut")
     err = check_error(tmp_path, text, capsys)
     assert f":{line_of(text, 'segmenter: sim-trut')}:" in err
-    assert "unknown segmenter 'sim-trut' (did you mean 'sim-truth'?)" in err
+    assert "'sim-truth'" in err
 
 
 def test_an_unknown_address_is_named_with_its_line_and_a_suggestion(tmp_path, capsys):

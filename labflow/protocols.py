@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from labflow.geometry import ContactRules, PixelFrame, Pose, Region
+from labflow.segmentation import Segmentation
 
 if TYPE_CHECKING:
     from labflow.clock import Clock
@@ -226,9 +227,13 @@ class SlideHandler(Protocol):
 
 @runtime_checkable
 class Segmenter(Protocol):
-    """Finds films in an image."""
+    """Finds films in a camera frame: a BGR uint8 array whose scale is about ``px_per_mm``.
 
-    def segment(self, image: np.ndarray) -> list[Film]: ...
+    The result is in the frame's own pixels (see :mod:`labflow.segmentation`); turning it into
+    films in mm, with regions, crops and layout names, is the same for every segmenter.
+    """
+
+    def find(self, image: np.ndarray, px_per_mm: float) -> Segmentation: ...
 
 
 @runtime_checkable
@@ -433,7 +438,7 @@ class PlansContacts(Protocol):
 class EstimatesContacts(Protocol):
     """An end-effector factory that models the seconds one contact takes."""
 
-    def estimate_contact_s(self, graph: StageGraph) -> float: ...
+    def estimate_contact_s(self, graph: StageGraph) -> float | None: ...
 
 
 # --- Factories, one type per plugin kind (see labflow.hookspecs) ----------------------------

@@ -31,6 +31,7 @@ from labflow.filmids import film_id
 from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import HasAddresses
+from labflow.roles import role_problems
 
 # ``${device.key}`` in a device's params: ``key`` of an earlier device's ``addresses``.
 ADDRESS_REF = re.compile(r"\$\{([A-Za-z_][\w-]*)\.([\w-]+)\}")
@@ -409,6 +410,8 @@ def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecip
     for i, label in enumerate(labels):
         if label in labels[:i]:
             raise loaded.error(("pipeline", i), f"two stages are labelled '{label}'; name one")
+    for problem in role_problems(loaded, registry):  # each role's device can do its part
+        raise problem
     return loaded
 
 

@@ -87,7 +87,8 @@ class StageGraph:
         factory = self.effector_factory
         if not isinstance(factory, EstimatesContacts) or self.recipe.effector is None:
             return None
-        return float(factory.estimate_contact_s(self))
+        seconds = factory.estimate_contact_s(self)  # None: a bound device cannot tell
+        return None if seconds is None else float(seconds)
 
 
 def _duration(seconds: float) -> str:

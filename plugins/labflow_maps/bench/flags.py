@@ -40,7 +40,7 @@ def spread_poses(region: Any, centre: np.ndarray, reach: float, k: int,
     from labflow.geometry import DEFAULT_RULES, Pose, check_contact, segment_distance
 
     rules = DEFAULT_RULES
-    reach = max(reach - 0.5 * rules.probe_length, 0.5)
+    reach = max(reach - 0.5 * rules.contact_length, 0.5)
     r = reach * np.sqrt(rng.uniform(0, 1, candidates))
     phi = rng.uniform(0, 2 * np.pi, candidates)
     yaw = rng.uniform(rules.yaw_min_deg, rules.yaw_max_deg, candidates)
@@ -49,11 +49,11 @@ def spread_poses(region: Any, centre: np.ndarray, reach: float, k: int,
     pool = [p for p in pool if check_contact(p, region, (), rules)]
     if not pool:
         return []
-    ends = np.array([p.endpoints(rules.probe_length) for p in pool])  # (n, 2, 2)
+    ends = np.array([p.endpoints(rules.contact_length) for p in pool])  # (n, 2, 2)
     gap = np.full(len(pool), np.inf)  # from each candidate to the nearest chosen contact
     chosen = [pool[0]]
     while len(chosen) < k:
-        a, b = chosen[-1].endpoints(rules.probe_length)
+        a, b = chosen[-1].endpoints(rules.contact_length)
         gap = np.minimum(gap, segment_distance(ends[:, 0], ends[:, 1], a, b))
         best = int(np.argmax(gap))
         if not check_contact(pool[best], region, chosen, rules):

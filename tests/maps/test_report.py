@@ -63,7 +63,7 @@ def _one_line_error(capsys) -> str:
     ("file", "not a directory"),
     ("not-a-run", "not a labflow run directory"),
     ("empty-run", "the run has no measurements"),
-    ("corrupt", "cannot read its store.sqlite"),
+    ("corrupt", "store.sqlite is damaged"),  # the store names the file and how to recover it
 ])
 def test_a_bad_directory_gets_one_clear_line(tmp_path, capsys, case, message):
     target = tmp_path / case

@@ -74,7 +74,8 @@ def small_demo(tmp_path: Path) -> Path:
 
 def rows(run_dir: Path) -> int:
     try:
-        db = sqlite3.connect(run_dir / "store.sqlite")
+        # Read-only: a poll must never create the store file before labflow does.
+        db = sqlite3.connect(f"file:{run_dir / 'store.sqlite'}?mode=ro", uri=True)
         n = db.execute("SELECT COUNT(*) FROM measurements").fetchone()[0]
         db.close()
         return n

@@ -26,10 +26,10 @@ from typing import Any, TypeGuard
 
 from pydantic import BaseModel
 
-from labflow.plugins import KINDS, Registry, UnknownPluginError, closest, get_registry
+from labflow.plugins import KINDS, Registry, UnknownPluginError, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import DeclaresAddresses
-from labflow.recipe import ADDRESS_REF, PLUGIN_KIND_KEY, LoadedRecipe
+from labflow.recipe import ADDRESS_REF, PLUGIN_KIND_KEY, LoadedRecipe, address_hint
 
 Path = tuple[str | int, ...]
 
@@ -140,13 +140,9 @@ def _check_address_refs(loaded: LoadedRecipe, registry: Registry) -> None:
                 if keys is None:
                     continue  # declares nothing: its addresses are known only once it is open
                 if key not in keys:
-                    hint = closest(key, keys)
-                    known = f"did you mean '{hint}'?" if hint else "it has " + ", ".join(keys)
-                    if not keys:
-                        known = "it publishes none"
                     raise loaded.error(
                         at, f"'{ref}': device '{device}' ({plugin}) has no address '{key}' "
-                        f"({known})"
+                        f"({address_hint(key, keys)})"
                     )
 
 

@@ -224,10 +224,21 @@ def resolve_addresses(params: Any, devices: Mapping[str, object]) -> Any:
         opened = devices[device]
         addresses = opened.addresses if isinstance(opened, HasAddresses) else {}
         if key not in addresses:
-            raise StageError(f"'{match.group(0)}': device '{device}' has no address '{key}'")
+            raise StageError(f"'{match.group(0)}': device '{device}' has no address '{key}' "
+                             f"({address_hint(key, addresses)})")
         return str(addresses[key])
 
     return ADDRESS_REF.sub(lookup, params)
+
+
+def address_hint(key: str, keys: typing.Iterable[str]) -> str:
+    """What to say of a missing address ``key``: the close one, and every key there is."""
+    keys = list(keys)
+    if not keys:
+        return "it publishes none: a device that serves others sets `addresses` in open()"
+    have = "it has " + ", ".join(keys)
+    hint = closest(key, keys)
+    return f"did you mean '{hint}'? {have}" if hint else have
 
 
 def _dotted(loc: tuple[str | int, ...]) -> str:

@@ -134,7 +134,7 @@ class SerialLine:
                     attempt -= 1  # a booting board is deaf: this try does not count
                     continue
                 last = f"no answer within {wait:g} s"
-                log.warning("%s: %s to %r; trying again", self.name, last, line)
+                self._warn_retry(last, line, attempt)
                 continue
             except (OSError, ConnectionError, asyncio.IncompleteReadError) as exc:
                 last = f"link lost ({_why(exc)})"
@@ -150,8 +150,14 @@ class SerialLine:
             if accept is None or accept(reply):
                 return reply
             last = f"unexpected reply {reply!r}"
-            log.warning("%s: %s to %r; trying again", self.name, last, line)
-        raise LineError(f"{self.name}: {line!r}: {last} ({self.retries + 1} tries)")
+            self._warn_retry(last, line, attempt)
+        tries = f"{self.retries + 1} {'try' if self.retries == 0 else 'tries'}"
+        raise LineError(f"{self.name}: {line!r}: {last} ({tries})")
+
+    def _warn_retry(self, what: str, line: str, attempt: int) -> None:
+        """Warn that ``line`` goes again, unless that was its last try (the error says it)."""
+        if attempt <= self.retries:
+            log.warning("%s: %s to %r; trying again", self.name, what, line)
 
     def _boot_wait(self, wait: float) -> float:
         """How long to wait for a reply: while booting, no later than the boot's end."""

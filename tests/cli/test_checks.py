@@ -77,7 +77,8 @@ def test_an_unknown_address_is_named_with_its_line_and_a_suggestion(tmp_path, ca
     text = edited("${lab.camera}", "${lab.camra}")
     err = check_error(tmp_path, text, capsys)
     assert f":{line_of(text, 'camra')}:" in err and "devices.camera.params.address" in err
-    assert "device 'lab' (sim-lab) has no address 'camra' (did you mean 'camera'?)" in err
+    assert ("device 'lab' (sim-lab) has no address 'camra' (did you mean 'camera'? it has "
+            "marlin, keithley, leds, profilometer, camera, truth)") in err
 
 
 def test_an_address_nothing_is_close_to_lists_the_known_ones(tmp_path, capsys):
@@ -154,3 +155,19 @@ def test_a_third_party_stage_marks_its_own_fields():
 def test_a_marker_must_name_a_plugin_kind():
     with pytest.raises(ValueError, match="unknown plugin kind 'planer'"):
         PluginRef("planer")
+
+
+def test_a_missing_address_at_run_time_lists_the_ones_the_device_has():
+    from labflow.errors import StageError
+    from labflow.recipe import resolve_addresses
+
+    class Sim:
+        addresses = {"probe": "/tmp/pty-probe", "truth": "/tmp/truth"}
+
+    with pytest.raises(StageError, match=r"^'\$\{srp_sim\.srp\}': device 'srp_sim' has no "
+                       r"address 'srp' \(it has probe, truth\)$"):
+        resolve_addresses({"port": "${srp_sim.srp}"}, {"srp_sim": Sim()})
+    with pytest.raises(StageError, match=r"has no address 'prob' \(did you mean 'probe'\? it "):
+        resolve_addresses({"port": "${srp_sim.prob}"}, {"srp_sim": Sim()})
+    with pytest.raises(StageError, match=r"has no address 'srp' \(it publishes none"):
+        resolve_addresses({"port": "${srp_sim.srp}"}, {"srp_sim": object()})

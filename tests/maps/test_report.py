@@ -84,7 +84,8 @@ def test_a_bad_directory_gets_one_clear_line(tmp_path, capsys, case, message):
 def test_an_unknown_value_field_is_named(small_run, capsys, tmp_path):
     run_dir, _ = small_run
     assert main(["report", str(run_dir), "--value-field", "g_pH", "--out", str(tmp_path)]) == 1
-    assert "no field 'g_pH'" in _one_line_error(capsys)
+    err = _one_line_error(capsys)
+    assert "no field 'g_pH'" in err and "choose one with --value-field" in err
 
 
 def test_a_two_slide_store_gets_a_figure_pair_per_slide(tmp_path, disc_film, reading,

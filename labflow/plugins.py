@@ -7,6 +7,7 @@ list of entry-point names, limits which of them load (unset: all; empty: none).
 from __future__ import annotations
 
 import difflib
+import logging
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -32,6 +33,8 @@ from labflow.protocols import (
 
 ENTRY_POINT_GROUP = "labflow"
 ALLOW_ENV = "LABFLOW_PLUGINS"
+
+log = logging.getLogger("labflow.plugins")
 
 # kind -> registration hook name; the kind names are what `labflow plugins` prints.
 KINDS: dict[str, str] = {
@@ -191,9 +194,30 @@ def make_manager(
             except Exception as exc:  # a broken plugin must name itself, not crash labflow
                 raise PluginError(f"plugin '{ep.name}' failed to load: {exc}") from exc
             pm.register(plugin, name=ep.name)
+            problem = _silent_plugin(pm, plugin)
+            if problem:
+                log.warning("labflow: plugin '%s' (entry point %s = %r) %s", ep.name, ep.name,
+                            ep.value, problem)
     for plugin in extra:
         pm.register(plugin)
     return pm
+
+
+def _silent_plugin(pm: pluggy.PluginManager, plugin: object) -> str:
+    """Why a loaded entry point will register nothing ('' when it implements a hook).
+
+    The usual cause: pytest or python run from the folder that holds the plugin's project, so
+    that folder (named like the package) is imported instead, as an empty namespace package.
+    """
+    name = getattr(plugin, "__name__", repr(plugin))
+    if getattr(plugin, "__file__", None) is None and hasattr(plugin, "__path__"):
+        where = ", ".join(str(p) for p in plugin.__path__)  # type: ignore[attr-defined]
+        return (f"loaded '{name}' as a namespace package ({where}), which registers nothing: "
+                "a folder of that name on sys.path (the current directory?) shadows the "
+                "installed package; run from elsewhere, or give the project a src/ layout")
+    if not pm.get_hookcallers(plugin):
+        return f"loaded module '{name}', which implements no labflow hook: it registers nothing"
+    return ""
 
 
 _registry: Registry | None = None

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from labflow import clock
 from labflow.errors import UsageError
+from labflow_sim import contact
 from labflow_sim.config import SimConfig, load_sim_config
 from labflow_sim.faults import FaultPlan
 from labflow_sim.gantry import Gantry
@@ -143,6 +144,7 @@ class SimLab:
         self._opened_slide: Any = self.slide  # presented as the first batch
         self._station_free = asyncio.Event()
         self.truth.record("lab_open", clock.get().now(), seed=seed, addresses=self.addresses)
+        contact.opened(self)  # plugin simulators may read its probe's contact
 
     # -- slide exchange (the SlideHandler protocol) --
 
@@ -207,6 +209,7 @@ class SimLab:
         if not self._open:
             return
         self._open = False
+        contact.closed(self)
         self.faults.stop()
         self.marlin.halt()
         self.leds.stop_serving()

@@ -1,6 +1,8 @@
 """``labflow new-plugin NAME --kind KIND``: a working, installable plugin package to start from.
 
-Templates live in ``templates/<kind>/`` beside the shared ``templates/common/`` files. Paths
+Templates live in ``templates/<kind>/`` beside the shared ``templates/common/`` files; the
+package goes under ``src/`` (a ``src/`` layout: the project folder, named like the package, can
+never be imported in its place). Paths
 holding ``PACKAGE`` or ``NAME`` are renamed, ``.tmpl`` is dropped, and these placeholders are
 filled in: ``{{package}}`` (the Python package, NAME itself), ``{{name}}`` (the registered
 name: NAME with ``-`` for ``_``), ``{{dist}}`` (the distribution), ``{{Class}}`` (a class name),
@@ -34,6 +36,9 @@ KINDS: dict[str, Kind] = {
                      "A single-point resistance end effector (move, touch down, bias, lift)."),
     "device": Kind(("device",), "device",
                    "A minimal SCPI source meter over pyvisa: sweep and make_safe."),
+    "serial-device": Kind(("device", "end_effector"), "serial device",
+                          "A contact probe on a serial line protocol: driver, simulator, "
+                          "effector."),
     "segmenter": Kind(("segmenter",), "segmenter",
                       "A colour-contrast film segmenter (Otsu threshold, connected parts)."),
     "predictor": Kind(("pose_predictor",), "pose predictor",

@@ -47,7 +47,8 @@ class ReportCommand:
         schema = (data.meta.get("schema") or {}).get("fields", {})
         if schema and args.value_field not in schema:
             raise UsageError(f"{args.dir}: its measurements have no field '{args.value_field}' "
-                             f"(they have {', '.join(sorted(schema))}; choose one with --value-field)")
+                             f"(they have {', '.join(sorted(schema))}; "
+                             "choose one with --value-field)")
         out = Path(args.out) if args.out else Path(args.dir) / "report"
         try:
             out.mkdir(parents=True, exist_ok=True)

@@ -40,10 +40,13 @@ class Venv:
         return subprocess.run([str(a) for a in args], cwd=cwd, env=self.env(), text=True,
                               capture_output=True, timeout=timeout)
 
-    def pip_install(self, *dirs: Path) -> None:
+    def pip_install(self, *dirs: Path, editable: tuple[Path, ...] = ()) -> None:
+        """Install ``dirs``, and ``editable`` with ``-e`` as the guide does (an editable
+        install is the one a project folder can shadow; it costs about 2 s a project)."""
         done = self.run(sys.executable, "-m", "pip", "--python", self.python, "install",
                         "--quiet", "--no-deps", "--no-build-isolation", "--no-compile",
-                        "--disable-pip-version-check", *dirs)
+                        "--disable-pip-version-check", *dirs,
+                        *(arg for d in editable for arg in ("-e", d)))
         assert done.returncode == 0, done.stderr[-3000:]
 
 
@@ -91,6 +94,11 @@ def build_walkthrough(dest: Path) -> Path:
     return root
 
 
+def generated_package(kind: str) -> str:
+    """The package the authoring tests generate for ``kind``: ``gen_serial_device``."""
+    return "gen_" + kind.replace("-", "_")
+
+
 @dataclass
 class Built:
     """Generated plugins, installed in the venv: what `labflow plugins` lists, test results."""
@@ -108,18 +116,25 @@ class Built:
 @pytest.fixture(scope="session")
 def authoring_plugins(tmp_path_factory: pytest.TempPathFactory, authoring_venv: Venv) -> Built:
     """Every kind generated as ``gen_<kind>``, plus the guide's walkthrough plugin, installed
-    with one pip call; then one `labflow plugins` and one pytest run over all their tests."""
+    with one pip call (the walkthrough and the serial device editable, as the guide says);
+    then one `labflow plugins` and one pytest run over all their tests, both from the folder
+    that holds the projects, where a project folder named like its package would shadow an
+    editable install without the scaffold's src/ layout."""
     from labflow import cli, scaffold
 
     dest = tmp_path_factory.mktemp("plugins")
     roots = []
     for kind in sorted(scaffold.KINDS):
-        assert cli.main(["new-plugin", f"gen_{kind}", "--kind", kind, "--dir", str(dest)]) == 0
-        roots.append(dest / f"gen_{kind}")
-    roots.append(build_walkthrough(dest))
-    authoring_venv.pip_install(*roots)
-    listed = authoring_venv.run(authoring_venv.python, "-m", "labflow", "plugins", "--json")
+        package = generated_package(kind)
+        assert cli.main(["new-plugin", package, "--kind", kind, "--dir", str(dest)]) == 0
+        roots.append(dest / package)
+    editable = (build_walkthrough(dest), dest / generated_package("serial-device"))
+    authoring_venv.pip_install(*(r for r in roots if r not in editable), editable=editable)
+    roots.append(editable[0])
+    listed = authoring_venv.run(authoring_venv.python, "-m", "labflow", "plugins", "--json",
+                                cwd=dest)
     assert listed.returncode == 0, listed.stderr
+    assert "registers nothing" not in listed.stderr, listed.stderr
     report = dest / "junit.xml"
     tests = authoring_venv.run(
         authoring_venv.python, "-m", "pytest", "-q", "-p", "no:cacheprovider",

@@ -24,8 +24,27 @@ def test_the_walkthrough_plugin_installs_and_its_tests_pass(authoring_plugins):
 
 def test_the_guide_is_in_the_order_the_issue_asks():
     heads = re.findall(r"^## (.+)$", GUIDE.read_text(), flags=re.M)
-    assert heads == ["What a plugin is", "Walkthrough: a new end effector", "Reference",
+    assert heads == ["What a plugin is", "Walkthrough: a new end effector",
+                     "A serial instrument", "Simulating your instrument", "Reference",
                      "Publishing"]
+
+
+def test_the_guide_quotes_the_serial_scaffold_as_it_is(tmp_path):
+    """Each block marked `# from the scaffold: PATH` is a verbatim part of that file as
+    `labflow new-plugin srp_probe --kind serial-device` writes it."""
+    from labflow import scaffold
+
+    root = scaffold.generate("srp_probe", "serial-device", tmp_path)
+    quoted = re.findall(r"^```\w+\n# from the scaffold: (\S+)\n(.*?)^```", GUIDE.read_text(),
+                        flags=re.M | re.S)
+    assert {path for path, _ in quoted} >= {"tests/test_srp_probe.py", "src/srp_probe/sim.py",
+                                            "recipes/srp-probe.yaml"}
+    for path, body in quoted:
+        text = (root / path).read_text()
+        if path.endswith(".yaml"):  # the recipe's devices, quoted without their comments
+            text = "\n".join(line for line in text.splitlines() if not line.startswith("#"))
+        for part in body.split("\n\n\n"):  # blocks of a file, quoted in order
+            assert part.strip("\n") in text, f"{path}: the guide's quote is not in the file"
 
 
 @pytest.mark.parametrize("doc, tag", [(GUIDE, "reference"), (RECIPES, "schema")])

@@ -15,7 +15,7 @@ KINDS = sorted(scaffold.KINDS)
 @pytest.mark.parametrize("kind", KINDS)
 def test_generated_plugin_installs_lists_runs_and_passes(authoring_plugins, kind):
     built = authoring_plugins
-    package = f"gen_{kind}"
+    package = "gen_" + kind.replace("-", "_")  # as the authoring_plugins fixture names it
     for registry_kind in scaffold.KINDS[kind].registry_kinds:
         assert (package, registry_kind, package.replace("_", "-")) in built.listed
     mine = built.results(package)
@@ -61,7 +61,7 @@ def test_bad_names_are_refused_with_one_line(tmp_path, capsys):
 
 def test_every_template_placeholder_is_filled(tmp_path):
     for kind in KINDS:
-        root = scaffold.generate(f"fill_{kind}", kind, tmp_path)
+        root = scaffold.generate("fill_" + kind.replace("-", "_"), kind, tmp_path)
         for path in root.rglob("*"):
             if path.is_file():
                 assert "{{" not in path.read_text(), path
@@ -79,3 +79,28 @@ def test_generated_code_and_the_walkthrough_are_ruff_clean(authoring_plugins):
     done = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *map(str, roots)],
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:]
+
+
+def test_the_serial_device_covers_garbled_replies_timeouts_and_the_film(authoring_plugins):
+    mine = authoring_plugins.results("gen_serial_device")
+    assert {"test_the_exact_lines_of_a_reading", "test_a_garbled_reply_is_asked_again",
+            "test_no_reply_is_tried_again_then_fails_in_one_line",
+            "test_recipe_runs"} <= set(mine), authoring_plugins.output
+    assert not any(mine.values()), authoring_plugins.output
+    assert (authoring_plugins.dest / "gen_serial_device" / "src" / "gen_serial_device"
+            / "sim.py").is_file()  # a src/ layout: the project folder cannot shadow it
+
+
+def test_the_serial_device_recipe_estimates_and_checks_its_roles(authoring_plugins,
+                                                                  authoring_venv, tmp_path):
+    recipe = authoring_plugins.dest / "gen_serial_device" / "recipes" / "gen-serial-device.yaml"
+    dry = authoring_venv.run(authoring_venv.python, "-m", "labflow", "run", recipe, "--dry-run")
+    assert dry.returncode == 0, dry.stderr[-2000:]
+    assert "estimated duration" in dry.stdout and "unknown" not in dry.stdout, dry.stdout
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text(recipe.read_text().replace("devices: {motion: motion, probe: probe}",
+                                                "devices: {motion: motion, probe: motion}"))
+    done = authoring_venv.run(authoring_venv.python, "-m", "labflow", "check", wrong)
+    assert done.returncode == 1
+    assert ("effector.devices.probe: device 'motion' (marlin) is not a reads resistance "
+            "(lacks read)") in done.stderr, done.stderr

@@ -211,7 +211,7 @@ def _silent_plugin(pm: pluggy.PluginManager, plugin: object) -> str:
     """
     name = getattr(plugin, "__name__", repr(plugin))
     if getattr(plugin, "__file__", None) is None and hasattr(plugin, "__path__"):
-        where = ", ".join(str(p) for p in plugin.__path__)  # type: ignore[attr-defined]
+        where = ", ".join(str(p) for p in plugin.__path__)
         return (f"loaded '{name}' as a namespace package ({where}), which registers nothing: "
                 "a folder of that name on sys.path (the current directory?) shadows the "
                 "installed package; run from elsewhere, or give the project a src/ layout")

@@ -102,5 +102,5 @@ def test_the_serial_device_recipe_estimates_and_checks_its_roles(authoring_plugi
                                                 "devices: {motion: motion, probe: motion}"))
     done = authoring_venv.run(authoring_venv.python, "-m", "labflow", "check", wrong)
     assert done.returncode == 1
-    assert ("effector.devices.probe: device 'motion' (marlin) is not a reads resistance "
+    assert ("effector.devices.probe: device 'motion' (marlin) is not a resistance probe "
             "(lacks read)") in done.stderr, done.stderr

@@ -29,7 +29,8 @@ from pydantic import BaseModel
 from labflow.plugins import KINDS, Registry, UnknownPluginError, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import DeclaresAddresses
-from labflow.recipe import ADDRESS_REF, PLUGIN_KIND_KEY, LoadedRecipe, address_hint
+from labflow.recipe import ADDRESS_REF, LoadedRecipe, address_hint
+from labflow.schema import PLUGIN_KIND_KEY
 
 Path = tuple[str | int, ...]
 

@@ -42,7 +42,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
-    from labflow.recipe import json_schema
+    from labflow.schema import json_schema
 
     print(json.dumps(json_schema(plugins=get_registry()), indent=2))
     return 0

@@ -1,6 +1,11 @@
 """Errors that reach the user as one line (or a few, when they must show what differs)."""
 
 
+def tries(n: int) -> str:
+    """``'1 try'``, ``'3 tries'``: how many tries a give-up message reports."""
+    return f"{n} {'try' if n == 1 else 'tries'}"
+
+
 class UsageError(Exception):
     """A problem with what the user asked for (bad input, an unreachable device...).
 

@@ -23,6 +23,7 @@ from typing import Any
 
 from labflow import clock as clocks
 from labflow.errors import UsageError
+from labflow.errors import tries as count_tries
 
 log = logging.getLogger("labflow.serial")
 
@@ -151,7 +152,7 @@ class SerialLine:
                 return reply
             last = f"unexpected reply {reply!r}"
             self._warn_retry(last, line, attempt)
-        tries = f"{self.retries + 1} {'try' if self.retries == 0 else 'tries'}"
+        tries = count_tries(self.retries + 1)
         raise LineError(f"{self.name}: {line!r}: {last} ({tries})")
 
     def _warn_retry(self, what: str, line: str, attempt: int) -> None:

@@ -151,7 +151,7 @@ def _limits(node: dict[str, Any]) -> str:
 
 def render_recipe_reference() -> str:
     """A table per model of the recipe's JSON Schema: key, type, default, description."""
-    from labflow.recipe import json_schema
+    from labflow.schema import json_schema
 
     schema = json_schema()
     defs = schema.get("$defs", {})

@@ -17,7 +17,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, tries
 from labflow_keithley import scpi
 from labflow_keithley.scpi import InstrumentError, Readings
 
@@ -108,7 +108,7 @@ class Keithley2400:
                 if attempt == self.p.retries:
                     raise InstrumentError(
                         f"{line}: no answer within {self._inst.timeout / 1000:g} s "
-                        f"({attempt + 1} tries)"
+                        f"({tries(attempt + 1)})"
                     ) from None
                 log.warning("%s timed out; clearing and sending again", line)
                 self.retried += 1

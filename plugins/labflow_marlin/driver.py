@@ -25,6 +25,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from labflow import clock
+from labflow.errors import tries
 from labflow.geometry import Pose
 from labflow.kinematics import AxisLimits, MotionModel, PivotArm, trapezoid_time
 from labflow.protocols import Contact
@@ -261,7 +262,7 @@ class Marlin:
         else:
             raise MarlinTimeout(
                 f"no answer from a Marlin on {p.port} to M110 "
-                f"({p.handshake_tries} tries of {p.handshake_timeout_s:g} s)"
+                f"({tries(p.handshake_tries)} of {p.handshake_timeout_s:g} s)"
             )
         reply = await link.request("M115", p.handshake_timeout_s)
         self.firmware = next((r for r in reply if "FIRMWARE_NAME" in r), " ".join(reply))
@@ -290,7 +291,7 @@ class Marlin:
                 delay = min(2 * delay, 4.0)
         raise ReconnectFailed(
             f"lost the Marlin on {p.port} and could not reconnect "
-            f"({p.reconnect_attempts + 1} tries): {last}"
+            f"({tries(p.reconnect_attempts + 1)}): {last}"
         )
 
     def _lose_position(self) -> None:

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from labflow import yamlsafe
-from labflow.recipe import json_schema
+from labflow.schema import json_schema
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = sorted((ROOT / "recipes").glob("*.yaml"))

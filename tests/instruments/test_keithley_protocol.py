@@ -232,15 +232,16 @@ def test_a_one_off_timeout_is_retried(scripted_socket):
     np.testing.assert_allclose(r.current, [G, 2 * G], rtol=1e-5)
 
 
-def test_a_dead_instrument_gives_up_with_a_clear_error(scripted_socket):
+@pytest.mark.parametrize("retries, said", [(1, "2 tries"), (0, "1 try")])
+def test_a_dead_instrument_gives_up_with_a_clear_error(scripted_socket, retries, said):
     model = Resistor()
     peer = scripted_socket(lambda line: None if line == ":READ?" else model(line))
 
     async def go():
-        async with Keithley2400(peer.resource, timeout_s=0.2, retries=1, mode="point") as k:
+        async with Keithley2400(peer.resource, timeout_s=0.2, retries=retries, mode="point") as k:
             await k.iv([1.0])
 
-    with pytest.raises(InstrumentError, match=r":READ\?: no answer within .* \(2 tries\)"):
+    with pytest.raises(InstrumentError, match=rf":READ\?: no answer within .* \({said}\)"):
         run(go())
 
 

@@ -109,3 +109,7 @@ def labflow_recorder() -> Iterator[Any]:
     yield Tracked
     for rec in made:
         rec.close()
+
+
+# The server fixture lives in its own module; importing it here registers it with pytest.
+from labflow.testing.postgres import postgresql  # noqa: E402, F401

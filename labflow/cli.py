@@ -62,7 +62,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from labflow.store import StoreError, open_existing
 
     try:
-        store = open_existing(args.dir)
+        store = open_existing(args.dir, args.db)
     except StoreError as exc:
         raise UsageError(str(exc)) from None
     try:
@@ -122,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="run directory (default: a new one under runs/)")
     p.add_argument("--resume", metavar="DIR", help="continue a stopped or killed run")
     p.add_argument("--force", action="store_true", help="resume even if the recipe changed")
+    p.add_argument("--db", metavar="URL", help="keep the run in this PostgreSQL database "
+                   "(postgresql://...; overrides the recipe's output.store)")
     p.add_argument(
         "--time-scale",
         type=float,
@@ -142,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="write a run's measurements as CSV")
     p.add_argument("dir", help="run directory")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
+    p.add_argument("--db", metavar="URL", help="the PostgreSQL store the run is kept in")
     p.set_defaults(func=_cmd_export)
 
     from labflow.scaffold import KINDS as PLUGIN_KINDS  # stdlib only: keeps --help fast

@@ -31,6 +31,7 @@ from labflow.plugins import Registry, UnknownPluginError, closest, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import HasAddresses
 from labflow.roles import role_problems
+from labflow.storage import STORE_HELP, StoreURL
 
 # ``${device.key}`` in a device's params: ``key`` of an earlier device's ``addresses``.
 ADDRESS_REF = re.compile(r"\$\{([A-Za-z_][\w-]*)\.([\w-]+)\}")
@@ -151,6 +152,7 @@ class OutputSpec(_Model):
         default="normal",
         description="SQLite durability: normal survives a killed process, full survives power loss",
     )
+    store: StoreURL | None = Field(default=None, description=STORE_HELP)
 
 
 class ClockSpec(_Model):

@@ -25,6 +25,7 @@ from labflow import recipe as recipes
 from labflow.engine import Engine, Outcome, State, compile_recipe
 from labflow.errors import RunAlreadyFinished, UsageError
 from labflow.progress import Progress
+from labflow.storage import is_postgresql, mask
 from labflow.store import DB_NAME, damaged
 
 EXIT_STOPPED = 3
@@ -73,9 +74,23 @@ def apply_viewer(loaded: recipes.LoadedRecipe, viewer: str) -> None:
     )
 
 
+def apply_store(loaded: recipes.LoadedRecipe, url: str) -> None:
+    """Keep the run in the database at ``url`` (``--db``), whatever the recipe's output.store.
+
+    Only the parsed recipe changes, so the recipe hash holds. The URL may carry a password
+    (it is the user's, not the recipe file's); it is shown masked, never in full.
+    """
+    if not is_postgresql(url):
+        raise UsageError(f"--db must be a postgresql:// URL, not {mask(url)!r}")
+    output = loaded.recipe.output.model_copy(update={"store": url})
+    loaded.recipe = loaded.recipe.model_copy(update={"output": output})
+
+
 def main(args: argparse.Namespace) -> int:
     _setup_logging()
     loaded = recipes.load_checked(args.recipe)
+    if getattr(args, "db", None):
+        apply_store(loaded, args.db)
     if getattr(args, "viewer", None) and not args.dry_run:
         apply_viewer(loaded, args.viewer)
     graph = compile_recipe(loaded)

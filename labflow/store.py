@@ -1,9 +1,8 @@
-"""The durable run journal: one SQLite database per run directory, in WAL mode.
+"""The durable run journal: SQLite in the run directory (WAL mode), or a lab's shared
+PostgreSQL database (``output.store``). The backends are in :mod:`labflow.storage`; every query
+is here, written once for both, and the tables are made by :mod:`labflow.migrations`.
 
-Every measurement is committed before the engine moves on. ``synchronous=NORMAL`` (default)
-survives a killed process: a committed transaction is in the WAL before ``commit`` returns.
-``synchronous=FULL`` also fsyncs the WAL on every commit, so it survives power loss, at a cost
-measured by ``labflow bench engine``.
+Every measurement is committed, in one transaction with its arrays, before the engine moves on.
 
 The store is generic: it keeps whatever arrays and scalar fields the end effector declared
 (its :class:`~labflow.protocols.MeasurementSchema` is saved with the run), plus the films and
@@ -15,102 +14,76 @@ from __future__ import annotations
 import csv
 import json
 import re
-import sqlite3
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
-from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose, Region
 from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
+from labflow.storage import Backend, Execute, StoreError, is_postgresql, mask
+from labflow.storage.sqlite import damaged
+
+__all__ = ["DB_NAME", "Store", "StoreError", "damaged", "open_existing"]
 
 DB_NAME = "store.sqlite"
+POINTER_NAME = "store.url"  # a run kept in PostgreSQL: its store's URL, password masked
 _NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS sessions (
-    id INTEGER PRIMARY KEY, started REAL NOT NULL, wall_s REAL DEFAULT 0, sim_s REAL DEFAULT 0,
-    outcome TEXT DEFAULT 'running');
-CREATE TABLE IF NOT EXISTS films (
-    batch TEXT NOT NULL, id TEXT NOT NULL, cx REAL, cy REAL, metadata TEXT NOT NULL,
-    PRIMARY KEY (batch, id));
-CREATE TABLE IF NOT EXISTS film_regions (
-    batch TEXT NOT NULL, id TEXT NOT NULL, kind TEXT NOT NULL, frame TEXT NOT NULL,
-    shape TEXT NOT NULL, data BLOB NOT NULL, PRIMARY KEY (batch, id));
-CREATE TABLE IF NOT EXISTS targets (
-    batch TEXT NOT NULL, seq INTEGER NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
-    x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
-    PRIMARY KEY (batch, seq), UNIQUE (batch, film, idx));
-CREATE TABLE IF NOT EXISTS measurements (
-    id INTEGER PRIMARY KEY, batch TEXT NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
-    x REAL, y REAL, yaw REAL, status TEXT NOT NULL, valid INTEGER NOT NULL, reason TEXT,
-    fields TEXT NOT NULL, t_sim REAL, t_wall REAL, session INTEGER,
-    UNIQUE (batch, film, idx));
-CREATE TABLE IF NOT EXISTS arrays (
-    measurement INTEGER NOT NULL REFERENCES measurements(id), name TEXT NOT NULL,
-    dtype TEXT NOT NULL, shape TEXT NOT NULL, data BLOB NOT NULL,
-    PRIMARY KEY (measurement, name));
-"""
-
-
-class StoreError(UsageError):
-    """The run directory cannot be used as asked (the message says what to do)."""
-
-
-# SQLite's codes for a file whose pages are not a sound database.
-_DAMAGED = ("SQLITE_CORRUPT", "SQLITE_NOTADB")
-
-
-def damaged(path: Path, exc: sqlite3.DatabaseError) -> StoreError | None:
-    """The error to show for a store that SQLite finds damaged; None for any other error."""
-    if getattr(exc, "sqlite_errorname", "") not in _DAMAGED:
-        return None
-    return StoreError(
-        f"{path} is damaged ({exc}); recover what it holds into a new file with: "
-        f"sqlite3 {path} .recover | sqlite3 {path.with_name('recovered.sqlite')}"
-    )
-
-
 class Store:
-    """A run's database. Open one per process; all writes go through this object."""
+    """A run's database. Open one per process; all writes go through this object.
 
-    def __init__(self, run_dir: str | Path, synchronous: str = "normal") -> None:
+    ``url`` None keeps the run in ``run_dir/store.sqlite``; a ``postgresql://`` URL keeps it
+    in that database, as the run named after ``run_dir``'s last part.
+    """
+
+    def __init__(self, run_dir: str | Path, synchronous: str = "normal",
+                 url: str | None = None) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / DB_NAME
         level = synchronous.upper()
         if level not in ("NORMAL", "FULL"):
             raise StoreError(f"synchronous must be normal or full, not {synchronous!r}")
-        self.db = sqlite3.connect(self.path, isolation_level=None)
-        try:
-            self.db.execute("PRAGMA journal_mode=WAL")
-            self.db.execute(f"PRAGMA synchronous={level}")
-            self.db.executescript(_SCHEMA)
-        except sqlite3.DatabaseError as exc:
-            self.db.close()
-            raise damaged(self.path, exc) or exc from None
+        self.backend: Backend
+        pointer = self.run_dir / POINTER_NAME  # where a run kept in PostgreSQL says it is
+        self._pointer: str | None = None
+        if is_postgresql(url):
+            from labflow.storage.postgresql import PostgresBackend
+
+            if self.path.exists():
+                raise StoreError(f"{self.run_dir}: this run is kept in its {DB_NAME}; "
+                                 "resume it without --db or output.store")
+            self.backend = PostgresBackend(str(url), self.run_dir.resolve().name)
+            self._pointer = mask(str(url))
+        else:
+            from labflow.storage.sqlite import SQLiteBackend
+
+            if pointer.exists() and not self.path.exists():
+                raise StoreError(f"{self.run_dir}: this run is kept in the PostgreSQL store "
+                                 f"{pointer.read_text().strip()}; give its URL with --db")
+            self.backend = SQLiteBackend(self.path, level)
+        self._rows = self.backend.rows
         self.session: int | None = None
 
     def close(self) -> None:
-        self.db.close()
+        self.backend.close()
 
     # --- metadata ---------------------------------------------------------------------------
 
     def set_meta(self, **values: Any) -> None:
-        with self._tx():
+        with self._tx() as run:
             for key, value in values.items():
-                self.db.execute(
-                    "INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value))
-                )
+                run("INSERT INTO meta (key, value) VALUES (?, ?) "
+                    "ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+                    (key, json.dumps(value)))
 
     def meta(self, key: str, default: Any = None) -> Any:
-        row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return json.loads(row[0]) if row else default
+        rows = self._rows("SELECT value FROM meta WHERE key = ?", (key,))
+        return json.loads(rows[0][0]) if rows else default
 
     def save_schema(self, schema: MeasurementSchema) -> None:
         self.set_meta(
@@ -130,42 +103,40 @@ class Store:
     # --- sessions (one per `labflow run` or `--resume`) -------------------------------------
 
     def begin_session(self) -> int:
-        with self._tx():
-            cur = self.db.execute("INSERT INTO sessions (started) VALUES (?)", (time.time(),))
-        self.session = cast(int, cur.lastrowid)  # set by every INSERT
+        with self._tx() as run:
+            rows = run("INSERT INTO sessions (started) VALUES (?) RETURNING id", (time.time(),))
+        self.session = int(rows[0][0])
+        if self._pointer:  # so that a resume without the URL is refused, not run afresh
+            (self.run_dir / POINTER_NAME).write_text(self._pointer + "\n")
         return self.session
 
     def end_session(self, wall_s: float, sim_s: float, outcome: str) -> None:
-        with self._tx():
-            self.db.execute(
-                "UPDATE sessions SET wall_s = ?, sim_s = ?, outcome = ? WHERE id = ?",
-                (wall_s, sim_s, outcome, self.session),
-            )
+        with self._tx() as run:
+            run("UPDATE sessions SET wall_s = ?, sim_s = ?, outcome = ? WHERE id = ?",
+                (wall_s, sim_s, outcome, self.session))
 
     def last_outcome(self) -> str | None:
         """How the latest session ended ('running' if it was killed); None before any."""
-        row = self.db.execute("SELECT outcome FROM sessions ORDER BY id DESC LIMIT 1").fetchone()
-        return row[0] if row else None
+        rows = self._rows("SELECT outcome FROM sessions ORDER BY id DESC LIMIT 1")
+        return rows[0][0] if rows else None
 
     def totals(self) -> tuple[float, float]:
         """Wall and simulated seconds over every session of the run."""
-        wall, sim = self.db.execute(
-            "SELECT COALESCE(SUM(wall_s), 0), COALESCE(SUM(sim_s), 0) FROM sessions"
-        ).fetchone()
+        ((wall, sim),) = self._rows(
+            "SELECT COALESCE(SUM(wall_s), 0), COALESCE(SUM(sim_s), 0) FROM sessions")
         return float(wall), float(sim)
 
     # --- films and targets ------------------------------------------------------------------
 
     def record_films(self, batch: str, films: Sequence[Film]) -> None:
-        with self._tx():
+        with self._tx() as run:
             for f in films:
-                self.db.execute(
-                    "INSERT OR IGNORE INTO films VALUES (?, ?, ?, ?, ?)",
-                    (batch, f.id, f.centroid[0], f.centroid[1], json.dumps(f.metadata)),
-                )
-                self._record_region(batch, f.id, f.region)
+                run("INSERT INTO films (batch, id, cx, cy, metadata) VALUES (?, ?, ?, ?, ?) "
+                    "ON CONFLICT DO NOTHING",
+                    (batch, f.id, f.centroid[0], f.centroid[1], json.dumps(f.metadata)))
+                self._record_region(run, batch, f.id, f.region)
 
-    def _record_region(self, batch: str, film_id: str, region: Region) -> None:
+    def _record_region(self, run: Execute, batch: str, film_id: str, region: Region) -> None:
         # Masks are bit-packed (a 200 x 200 film is 5 kB); other region kinds are not kept.
         if isinstance(region, MaskRegion):
             kind, frame = "mask", {"origin": list(region.frame.origin),
@@ -176,10 +147,8 @@ class Store:
             shape, data = list(region.vertices.shape), region.vertices.astype("<f8").tobytes()
         else:
             return
-        self.db.execute(
-            "INSERT OR IGNORE INTO film_regions VALUES (?, ?, ?, ?, ?, ?)",
-            (batch, film_id, kind, json.dumps(frame), json.dumps(shape), data),
-        )
+        run("INSERT INTO film_regions VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+            (batch, film_id, kind, json.dumps(frame), json.dumps(shape), data))
 
     def film_objects(self) -> list[tuple[str, Film]]:
         """``(batch, Film)`` for every recorded film, regions rebuilt from what was stored.
@@ -187,7 +156,7 @@ class Store:
         A film whose region kind is not kept has ``region`` None.
         """
         regions: dict[tuple[str, str], Region] = {}
-        for batch, fid, kind, frame, shape, data in self.db.execute(
+        for batch, fid, kind, frame, shape, data in self._rows(
             "SELECT batch, id, kind, frame, shape, data FROM film_regions"
         ):
             dims = tuple(json.loads(shape))
@@ -207,14 +176,15 @@ class Store:
         ]
 
     def films(self) -> list[dict[str, Any]]:
-        rows = self.db.execute("SELECT batch, id, cx, cy, metadata FROM films ORDER BY rowid")
+        # Insertion order: SQLite's implicit rowid, a column of that name on PostgreSQL.
+        rows = self._rows("SELECT batch, id, cx, cy, metadata FROM films ORDER BY rowid")
         return [
             {"batch": b, "id": i, "cx": x, "cy": y, "metadata": json.loads(m)}
             for b, i, x, y, m in rows
         ]
 
     def targets(self, batch: str) -> list[Target]:
-        rows = self.db.execute(
+        rows = self._rows(
             "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? ORDER BY seq", (batch,)
         )
         return [Target(f, i, Pose(x, y, yaw)) for f, i, x, y, yaw in rows]
@@ -227,27 +197,26 @@ class Store:
         kept = self.targets(batch)
         if kept:
             return kept
-        with self._tx():
+        with self._tx() as run:
             for seq, t in enumerate(targets):
-                self.db.execute(
-                    "INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    (batch, seq, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg),
-                )
+                run("INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (batch, seq, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg))
         return list(targets)
 
     # --- measurements -----------------------------------------------------------------------
 
     def done(self, batch: str) -> set[tuple[str, int]]:
         """(film, pose index) pairs with a committed measurement in ``batch``."""
-        rows = self.db.execute("SELECT film, idx FROM measurements WHERE batch = ?", (batch,))
+        rows = self._rows("SELECT film, idx FROM measurements WHERE batch = ?", (batch,))
         return {(f, i) for f, i in rows}
 
     def record(self, batch: str, m: Measurement) -> int:
         """Commit one measurement with its arrays, in one transaction."""
-        with self._tx():
-            cur = self.db.execute(
+        with self._tx() as run:
+            rows = run(
                 "INSERT INTO measurements (batch, film, idx, x, y, yaw, status, valid, reason,"
-                " fields, t_sim, t_wall, session) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                " fields, t_sim, t_wall, session) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                " RETURNING id",
                 (
                     batch,
                     m.film,
@@ -264,20 +233,18 @@ class Store:
                     self.session,
                 ),
             )
-            mid = cast(int, cur.lastrowid)
+            mid = int(rows[0][0])
             for name, arr in m.arrays.items():
                 a = np.ascontiguousarray(arr)
-                self.db.execute(
-                    "INSERT INTO arrays VALUES (?, ?, ?, ?, ?)",
-                    (mid, name, a.dtype.str, json.dumps(a.shape), a.tobytes()),
-                )
+                run("INSERT INTO arrays VALUES (?, ?, ?, ?, ?)",
+                    (mid, name, a.dtype.str, json.dumps(a.shape), a.tobytes()))
         return mid
 
     def measurements(self, with_arrays: bool = False) -> Iterator[dict[str, Any]]:
-        rows = self.db.execute(
+        rows = self._rows(
             "SELECT id, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim "
             "FROM measurements ORDER BY id"
-        ).fetchall()
+        )
         for mid, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim in rows:
             row = {
                 "id": mid,
@@ -310,7 +277,7 @@ class Store:
         ]
 
     def arrays(self, measurement_id: int) -> dict[str, np.ndarray]:
-        rows = self.db.execute(
+        rows = self._rows(
             "SELECT name, dtype, shape, data FROM arrays WHERE measurement = ?", (measurement_id,)
         )
         return {
@@ -324,7 +291,7 @@ class Store:
         together: ``{"skipped: too close to the edge (# mm)": 3, ...}``, sorted by reason.
         """
         tally: dict[str, int] = {}
-        rows = self.db.execute(
+        rows = self._rows(
             "SELECT status, COALESCE(reason, ''), COUNT(*) FROM measurements "
             "WHERE status != 'measured' GROUP BY status, reason"
         )
@@ -335,13 +302,10 @@ class Store:
         return dict(sorted(tally.items()))
 
     def counts(self) -> dict[str, int]:
-        total, valid = self.db.execute(
-            "SELECT COUNT(*), COALESCE(SUM(valid), 0) FROM measurements"
-        ).fetchone()
-        by_status = dict(
-            self.db.execute("SELECT status, COUNT(*) FROM measurements GROUP BY status")
-        )
-        films = self.db.execute("SELECT COUNT(*) FROM films").fetchone()[0]
+        ((total, valid),) = self._rows(
+            "SELECT COUNT(*), COALESCE(SUM(valid), 0) FROM measurements")
+        by_status = dict(self._rows("SELECT status, COUNT(*) FROM measurements GROUP BY status"))
+        films = self._rows("SELECT COUNT(*) FROM films")[0][0]
         return {
             "measurements": int(total),
             "valid": int(valid),
@@ -372,7 +336,7 @@ class Store:
         times = ("committed_utc", "t_sim_s", "session")
         header += [k for k in times if k not in header]
         when = {mid: (t_wall, session) for mid, t_wall, session in
-                self.db.execute("SELECT id, t_wall, session FROM measurements")}
+                self._rows("SELECT id, t_wall, session FROM measurements")}
         simulated = self._simulated()
         n = 0
         with open(out, "w", newline="") as fh:
@@ -403,18 +367,8 @@ class Store:
     # --- internals --------------------------------------------------------------------------
 
     def _tx(self) -> Any:
-        return _Transaction(self.db)
-
-
-class _Transaction:
-    def __init__(self, db: sqlite3.Connection) -> None:
-        self.db = db
-
-    def __enter__(self) -> None:
-        self.db.execute("BEGIN IMMEDIATE")
-
-    def __exit__(self, exc_type: Any, *_: Any) -> None:
-        self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+        """All or nothing: ``with self._tx() as run: run(sql, params)``."""
+        return self.backend.transaction()
 
 
 def _jsonable(fields: dict[str, Any]) -> dict[str, Any]:
@@ -434,9 +388,16 @@ def _cell(value: Any) -> Any:
     return "" if value is None else value
 
 
-def open_existing(run_dir: str | Path) -> Store:
-    """Open a finished or stopped run's store; a clear error if there is none."""
+def open_existing(run_dir: str | Path, url: str | None = None) -> Store:
+    """Open a finished or stopped run's store (in PostgreSQL at ``url``, if given); a clear
+    error if there is none."""
     path = Path(run_dir) / DB_NAME
-    if not path.is_file():
+    if url is None and not path.is_file() and not (Path(run_dir) / POINTER_NAME).is_file():
         raise StoreError(f"{run_dir}: no labflow run here (missing {DB_NAME})")
-    return Store(run_dir)
+    if url is not None and not Path(run_dir).is_dir():
+        raise StoreError(f"{run_dir}: no labflow run here")
+    store = Store(run_dir, url=url)
+    if store.meta("recipe_hash") is None:
+        store.close()
+        raise StoreError(f"{run_dir}: no labflow run kept in {store.backend.where}")
+    return store

@@ -162,7 +162,8 @@ class Engine:
 
     def _open_store(self) -> None:
         recipe = self.graph.loaded
-        self.store = Store(self.run_dir, recipe.recipe.output.synchronous)
+        output = recipe.recipe.output
+        self.store = Store(self.run_dir, output.synchronous, output.store)
         try:
             self._check_store()
         except BaseException:

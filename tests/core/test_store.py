@@ -3,12 +3,25 @@
 from __future__ import annotations
 
 import math
+import sqlite3
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose
 from labflow.protocols import Film, Measurement
-from labflow.store import Store
+from labflow.store import Store, StoreError
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def open_store(request) -> Callable[[Path], Store]:
+    """``open_store(run_dir)``: the run's store, on SQLite or on one fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return Store
+    url = request.getfixturevalue("postgresql").new_database()
+    return lambda run_dir: Store(run_dir, url=url)
 
 
 def _disc(n: int = 40, r: float = 15.0) -> np.ndarray:
@@ -16,17 +29,17 @@ def _disc(n: int = 40, r: float = 15.0) -> np.ndarray:
     return (xx - 20) ** 2 + (yy - 19) ** 2 < r**2
 
 
-def test_film_regions_survive_a_reopen(tmp_path):
+def test_film_regions_survive_a_reopen(tmp_path, open_store):
     mask_region = MaskRegion(_disc(), PixelFrame((12.5, 30.25), 0.117))
     square = PolygonRegion(np.array([[0, 0], [4, 0], [4, 4], [0, 4]], float))
-    store = Store(tmp_path)
+    store = open_store(tmp_path)
     store.record_films("slide-1", [
         Film("A1", mask_region, (14.8, 32.5), {"composition": 0.25}),
         Film("A2", square, (2.0, 2.0), {}),
     ])
     store.close()
 
-    store = Store(tmp_path)
+    store = open_store(tmp_path)
     films = dict((f.id, (b, f)) for b, f in store.film_objects())
     store.close()
     batch, a1 = films["A1"]
@@ -38,8 +51,8 @@ def test_film_regions_survive_a_reopen(tmp_path):
     assert np.array_equal(films["A2"][1].region.vertices, square.vertices)
 
 
-def test_measurements_come_back_as_objects_with_their_arrays(tmp_path):
-    store = Store(tmp_path)
+def test_measurements_come_back_as_objects_with_their_arrays(tmp_path, open_store):
+    store = open_store(tmp_path)
     v = np.linspace(-40, 40, 40)
     store.record("slide-1", Measurement(
         "A1", 0, Pose(10.0, 20.0, 12.5), "measured", True, fields={"g_ph_S": 2.5e-9},
@@ -60,3 +73,71 @@ def test_measurements_come_back_as_objects_with_their_arrays(tmp_path):
     value = got[1].fields["g_ph_S"]
     assert value is None or math.isnan(value)
     assert got[1].reason == "open circuit"
+
+
+def _pose(film: str, i: int, status: str = "measured") -> Measurement:
+    return Measurement(film, i, Pose(1.0 + i, 2.0, 0.0), status, status == "measured",
+                       fields={"g": 0.5 * i}, arrays={"v": np.arange(3.0) + i})
+
+
+def test_a_pose_is_kept_once_and_a_refused_one_leaves_nothing_behind(tmp_path, open_store):
+    store = open_store(tmp_path)
+    store.record("s", _pose("A1", 0))
+    # The database itself refuses a second row for one pose: a rerun can never double it.
+    with pytest.raises(Exception, match="(?i)unique"):
+        store.record("s", _pose("A1", 0))
+    rows = list(store.measurements(with_arrays=True))
+    assert len(rows) == 1 and np.array_equal(rows[0]["arrays"]["v"], np.arange(3.0))
+    assert store.counts()["measurements"] == 1
+    store.close()
+
+
+def test_a_reopened_store_resumes_where_it_stopped(tmp_path, open_store):
+    store = open_store(tmp_path)
+    store.set_meta(recipe_hash="abc", seed=4)
+    first = store.begin_session()
+    planned = [_pose(f, i) for f in ("A1", "A2") for i in range(2)]
+    from labflow.protocols import Target
+    targets = [Target(m.film, m.pose_index, m.pose) for m in planned]
+    assert store.record_targets("s", targets) == targets
+    store.record("s", planned[0])
+    store.record("s", _pose("A1", 1, "skipped"))
+    store.end_session(2.0, 30.0, "stopped")
+    store.close()
+
+    store = open_store(tmp_path)  # as --resume opens it: same plan, same done set
+    assert store.meta("recipe_hash") == "abc" and store.meta("seed") == 4
+    assert store.last_outcome() == "stopped"
+    assert store.record_targets("s", list(reversed(targets))) == targets  # never a re-plan
+    assert store.done("s") == {("A1", 0), ("A1", 1)}
+    assert store.begin_session() == first + 1
+    store.end_session(1.0, 10.0, "finished")
+    assert store.totals() == (3.0, 40.0)
+    assert store.reasons() == {"skipped: no reason given": 1}
+    assert store.counts() == {"measurements": 2, "valid": 1, "films": 0, "skipped": 1,
+                              "flagged": 0, "failed": 0}
+    store.close()
+
+
+def test_a_store_newer_than_this_labflow_is_refused_in_one_line(tmp_path):
+    Store(tmp_path).close()
+    db = sqlite3.connect(tmp_path / "store.sqlite")
+    assert db.execute("PRAGMA user_version").fetchone() == (1,)  # migrations applied
+    db.execute("PRAGMA user_version = 99")
+    db.close()
+    with pytest.raises(StoreError, match="schema is version 99, newer than this labflow") as e:
+        Store(tmp_path)
+    assert "\n" not in str(e.value)
+
+
+def test_an_existing_store_from_before_migrations_opens_unchanged(tmp_path):
+    """A store made before versioned migrations (user_version 0) is at version 1 as it is."""
+    Store(tmp_path).close()
+    db = sqlite3.connect(tmp_path / "store.sqlite")
+    db.execute("PRAGMA user_version = 0")
+    db.execute("INSERT INTO meta VALUES ('name', '\"old\"')")
+    db.commit()
+    db.close()
+    store = Store(tmp_path)
+    assert store.meta("name") == "old"
+    store.close()

@@ -38,7 +38,19 @@ def labflow(*args: str, env: dict | None = None, **kw) -> subprocess.Popen:
     )
 
 
-def committed(run_dir: Path) -> set[tuple[str, int]]:
+def committed(run_dir: Path, url: str | None = None) -> set[tuple[str, int]]:
+    return set(measured(run_dir, url))
+
+
+def measured(run_dir: Path, url: str | None = None) -> list[tuple[str, int]]:
+    """Every committed (film, pose) row: in the run's SQLite file, or its PostgreSQL schema."""
+    if url:
+        import psycopg
+
+        with psycopg.connect(url) as pg:
+            table = f'"run:{run_dir.name}".measurements'
+            exists = pg.execute("SELECT to_regclass(%s)", (table,)).fetchone()[0]
+            return pg.execute(f"SELECT film, idx FROM {table}").fetchall() if exists else []
     db_path = run_dir / "store.sqlite"
     if not db_path.exists():
         return set()
@@ -48,44 +60,54 @@ def committed(run_dir: Path) -> set[tuple[str, int]]:
     except sqlite3.OperationalError:  # killed before the schema was written
         rows = []
     db.close()
-    return {(f, i) for f, i in rows}
+    return [(f, i) for f, i in rows]
 
 
-def wait_for_rows(proc: subprocess.Popen, run_dir: Path, at_least: int, timeout: float = 60):
+def wait_for_rows(proc: subprocess.Popen, run_dir: Path, at_least: int, timeout: float = 60,
+                  url: str | None = None):
     deadline = time.monotonic() + timeout
-    while len(committed(run_dir)) < at_least:
+    while len(committed(run_dir, url)) < at_least:
         if proc.poll() is not None:
             raise AssertionError(f"the run ended early: {proc.stderr.read()}")
         assert time.monotonic() < deadline, "the run made no progress"
         time.sleep(0.05)
 
 
-def test_kill_minus_nine_then_resume_measures_every_pose_exactly_once(tmp_path):
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request) -> str | None:
+    """None: the run's own SQLite file; else a fresh PostgreSQL database given with --db."""
+    if request.param == "sqlite":
+        return None
+    return request.getfixturevalue("postgresql").new_database()
+
+
+def test_kill_minus_nine_then_resume_measures_every_pose_exactly_once(tmp_path, store_url):
     recipe = demo_variant(tmp_path, 3, 4)  # 12 films x 6 poses
+    db = ["--db", store_url] if store_url else []
     run_dir = tmp_path / "run"
     expected = {(f"{r}{c}", i) for r in "ABC" for c in range(1, 5) for i in range(6)}
     seen: set[tuple[str, int]] = set()
     # Kill at several moments: before anything is committed, then after growing counts.
     for rows_before_kill in [0, 5, 20, 41]:
-        args = ["run", str(recipe), "--time-scale", "200"]
+        args = ["run", str(recipe), "--time-scale", "200", *db]
         # A run killed before it made its directory is started afresh, as a user would.
         args += ["--resume" if run_dir.exists() else "--out", str(run_dir)]
         proc = labflow(*args)
         if rows_before_kill:
-            wait_for_rows(proc, run_dir, rows_before_kill)
+            wait_for_rows(proc, run_dir, rows_before_kill, url=store_url)
         else:
             time.sleep(0.3)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        now = committed(run_dir)
+        now = committed(run_dir, store_url)
         assert seen <= now, "a committed measurement was lost"
         seen = now
-    final = labflow("run", str(recipe), "--time-scale", "1000", "--resume", str(run_dir))
+    final = labflow("run", str(recipe), "--time-scale", "1000", "--resume", str(run_dir), *db)
     out, err = final.communicate(timeout=120)
     assert final.returncode == 0, err
-    db = sqlite3.connect(run_dir / "store.sqlite")
-    pairs = db.execute("SELECT film, idx FROM measurements").fetchall()
+    pairs = measured(run_dir, store_url)
     assert len(pairs) == len(expected) and set(pairs) == expected
+    assert (run_dir / "store.sqlite").exists() == (store_url is None)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["measurements"] == 72 and summary["films"] == 12
     assert summary["state"] == "finished"

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+
+from labflow.testing.postgres import find_bindir
 
 psycopg = pytest.importorskip("psycopg")
 
@@ -23,3 +27,11 @@ def test_a_new_database_is_empty_and_reachable_from_pg_variables(postgresql, mon
         assert conn.execute("SELECT current_database()").fetchone() == (name,)
         tables = conn.execute("SELECT count(*) FROM pg_tables WHERE schemaname = 'public'")
         assert tables.fetchone() == (0,)
+
+
+@pytest.mark.skipif(not Path("/usr/lib/postgresql").is_dir(), reason="no Debian PostgreSQL")
+def test_debians_server_binaries_are_found_without_path(monkeypatch):
+    monkeypatch.setenv("PATH", "")
+    bindir = find_bindir()
+    assert bindir is not None and bindir.parent.parent == Path("/usr/lib/postgresql")
+    assert (bindir / "initdb").is_file() and (bindir / "pg_ctl").is_file()

@@ -135,3 +135,15 @@ def test_two_runs_in_one_database_keep_their_rows_apart(tmp_path, postgresql):
     assert [r["x_mm"] for r in b.measurements()] == [1.0]
     a.close()
     b.close()
+
+
+def test_a_db_url_on_the_command_line_overrides_the_recipes_store(tmp_path, postgresql):
+    url = postgresql.new_database()
+    recipe = small_demo(tmp_path, store=f"postgresql://labflow@/nowhere?host={tmp_path}")
+    proc = labflow("run", str(recipe), "--out", str(tmp_path / "r"), "--time-scale", "1e6")
+    assert proc.returncode == 1 and "cannot open the store" in proc.stderr  # the recipe's
+    proc = labflow("run", str(recipe), "--out", str(tmp_path / "r"), "--time-scale", "1e6",
+                   "--db", url)
+    assert proc.returncode == 0, proc.stderr
+    with psycopg.connect(url) as db:
+        assert db.execute('SELECT count(*) FROM "run:r".measurements').fetchone() == (12,)

@@ -75,6 +75,27 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from labflow import checks, recipe
+    from labflow.campaigns import Queue
+    from labflow.storage import is_postgresql, mask
+
+    if not is_postgresql(args.db):
+        raise UsageError(f"--db must be a postgresql:// URL, not {mask(args.db)!r}")
+    loaded = checks.check_recipe(recipe.load_checked(args.recipe)) if args.action == "submit" \
+        else None
+    queue = Queue(args.db)
+    try:
+        if loaded is not None:
+            print(queue.submit(loaded.recipe.name, loaded.hash, loaded.text, args.slides))
+        else:
+            status = queue.status(args.id if args.id is not None else queue.latest())
+            print(json.dumps(status, indent=2))
+    finally:
+        queue.close()
+    return 0
+
+
 def _cmd_new_plugin(args: argparse.Namespace) -> int:
     from labflow import scaffold
 
@@ -146,6 +167,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
     p.add_argument("--db", metavar="URL", help="the PostgreSQL store the run is kept in")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("campaign", help="a lab's campaign queue in PostgreSQL (docs/lab.md)")
+    camp = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    cp = camp.add_parser("submit", help="queue a campaign's slides and print its id")
+    cp.add_argument("recipe", help="recipe YAML file")
+    cp.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
+    cp.add_argument("--slides", type=int, default=1, metavar="N", help="slides (default 1)")
+    cp.set_defaults(func=_cmd_campaign)
+    cp = camp.add_parser("status", help="slides, measurements and stations, as JSON")
+    cp.add_argument("id", nargs="?", type=int, help="campaign id (default: the latest)")
+    cp.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
+    cp.set_defaults(func=_cmd_campaign, recipe=None)
 
     from labflow.scaffold import KINDS as PLUGIN_KINDS  # stdlib only: keeps --help fast
 

@@ -38,23 +38,30 @@ def _reason(exc: Exception, url: str) -> str:
     return scrub("; ".join([text, *hints]), url)
 
 
+def connect(url: str, **options: Any) -> Any:
+    """A psycopg connection to ``url``, or a one-line :class:`StoreError` saying why not."""
+    try:
+        import psycopg
+    except ImportError:
+        raise StoreError("a postgresql:// store needs psycopg: "
+                         "pip install 'labflow[postgresql]'") from None
+    try:
+        return psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S, **options)
+    except psycopg.Error as exc:
+        raise StoreError(f"cannot open the store at {mask(url)}: {_reason(exc, url)}") from None
+
+
 class PostgresBackend:
     def __init__(self, url: str, run: str) -> None:
-        try:
-            import psycopg
-            from psycopg import sql
-            from psycopg_pool import ConnectionPool
-        except ImportError:
-            raise StoreError("a postgresql:// store needs psycopg: "
-                             "pip install 'labflow[postgresql]'") from None
+        connect(url).close()  # reachable, and the password is right: else one clear line
+        import psycopg
+        from psycopg import sql
+        from psycopg_pool import ConnectionPool
+
         self.url, self.schema = url, schema_name(run)
         self.where = f"{mask(url)} (run {run})"
         self._psycopg = psycopg
         self._search_path = sql.SQL("SET search_path TO {}").format(sql.Identifier(self.schema))
-        try:
-            psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S).close()
-        except psycopg.Error as exc:
-            raise StoreError(f"cannot open the store at {mask(url)}: {_reason(exc, url)}") from None
         self.pool = ConnectionPool(
             url, min_size=1, max_size=4, open=False, configure=self._configure,
             kwargs={"connect_timeout": CONNECT_TIMEOUT_S}, name=f"labflow {self.schema}")

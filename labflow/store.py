@@ -55,8 +55,8 @@ class Store:
             from labflow.storage.postgresql import PostgresBackend
 
             if self.path.exists():
-                raise StoreError(f"{self.run_dir}: this run is kept in its {DB_NAME}; "
-                                 "resume it without --db or output.store")
+                raise StoreError(f"{self.run_dir}: this run is kept in its {DB_NAME}, not in "
+                                 "PostgreSQL: leave out --db (and the recipe's output.store)")
             self.backend = PostgresBackend(str(url), self.run_dir.resolve().name)
             self._pointer = mask(str(url))
         else:

@@ -147,3 +147,12 @@ def test_a_db_url_on_the_command_line_overrides_the_recipes_store(tmp_path, post
     assert proc.returncode == 0, proc.stderr
     with psycopg.connect(url) as db:
         assert db.execute('SELECT count(*) FROM "run:r".measurements').fetchone() == (12,)
+
+
+def test_a_sqlite_run_is_not_continued_in_postgresql(tmp_path, postgresql):
+    recipe = small_demo(tmp_path)
+    run_dir = tmp_path / "run"
+    assert labflow("run", str(recipe), "--out", str(run_dir), "--time-scale", "1e6").returncode == 0
+    proc = labflow("run", str(recipe), "--resume", str(run_dir), "--db", postgresql.url())
+    assert proc.returncode == 1 and "kept in its store.sqlite, not in PostgreSQL" in proc.stderr
+    assert PASSWORD not in proc.stderr

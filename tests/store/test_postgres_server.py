@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,15 @@ def test_debians_server_binaries_are_found_without_path(monkeypatch):
     bindir = find_bindir()
     assert bindir is not None and bindir.parent.parent == Path("/usr/lib/postgresql")
     assert (bindir / "initdb").is_file() and (bindir / "pg_ctl").is_file()
+
+
+def test_without_server_binaries_a_test_is_skipped_saying_why(tmp_path):
+    (tmp_path / "conftest.py").write_text(
+        "import labflow.testing.postgres as pg\npg.find_bindir = lambda: None\n")
+    (tmp_path / "test_uses_it.py").write_text("def test_it(postgresql):\n    pass\n")
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-rs", "-p", "no:cacheprovider",
+                           str(tmp_path)], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout
+    assert "1 skipped" in proc.stdout
+    assert "PostgreSQL server binaries (initdb, pg_ctl) not found" in proc.stdout, proc.stdout

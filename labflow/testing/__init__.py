@@ -15,6 +15,8 @@ test asks for one.
   reply or leftover fails the test (at ``peer.verify()``, or at teardown).
 * ``labflow_recorder``: ``Recorder.serial(port)`` / ``Recorder.tcp(host, port)`` /
   ``Recorder.visa(resource)``, closed at teardown; ``rec.save(path)`` writes a script.
+* ``postgresql``: a throwaway PostgreSQL server for the session (``.url()``, ``.env()``,
+  ``.new_database()``); skips, saying why, where the server binaries are not installed.
 """
 
 from __future__ import annotations

@@ -20,9 +20,10 @@ from labflow_sim.outline import Outline, ShapeDraw, make_outline
 
 @dataclass(frozen=True)
 class Ranges:
-    """Every fixed range of the slide model (lengths in mm, thickness in um, G in S)."""
+    """Every fixed range of the slide model (lengths in mm, thickness in um, G in S).
 
-    diameter_mm: tuple[float, float] = (4.0, 8.0)
+    The drops' sizes are the one choice: see :data:`DROP_DIAMETERS_MM`."""
+
     max_elongation: float = 1.4
     wobble_rms: tuple[float, float] = (0.01, 0.03)  # fraction of the radius
     wobble_orders: tuple[int, int] = (3, 8)
@@ -53,6 +54,15 @@ class Ranges:
 
 
 RANGES = Ranges()
+
+# Equivalent diameter (mm, uniform) of the drops, by slide preset. "paper": films like the
+# paper's, on which a 4.5 mm probe nearly always fits three contacts (docs/simulator.md has
+# the figure); "small-drops": the earlier 4-8 mm range, where about 2 films in 5 hold fewer.
+SlidePreset = Literal["paper", "small-drops"]
+DROP_DIAMETERS_MM: dict[SlidePreset, tuple[float, float]] = {
+    "paper": (6.0, 8.0),
+    "small-drops": (4.0, 8.0),
+}
 
 DefectKind = Literal["pinholes", "degraded"]
 
@@ -235,10 +245,11 @@ def draw_film(
     dented: bool,
     defective: bool,
     fits: Callable[[Outline], bool],
+    diameter_mm: tuple[float, float] = DROP_DIAMETERS_MM["paper"],
 ) -> FilmTruth:
     """Draw one film. ``fits(outline)`` says whether an outline clears its placed neighbours;
-    a film that does not fit turns, then shrinks (within the diameter range) until it does."""
-    diameter = _uniform(rng, RANGES.diameter_mm)
+    a film that does not fit turns, then shrinks (within ``diameter_mm``) until it does."""
+    diameter = _uniform(rng, diameter_mm)
     shape = draw_shape(rng, dented)
     outline = shape_outline(center, diameter, shape)
     tries = 0
@@ -249,7 +260,7 @@ def draw_film(
                               shape.dent)
         else:
             diameter *= 0.97
-            if diameter < RANGES.diameter_mm[0]:
+            if diameter < diameter_mm[0]:
                 raise ValueError(
                     f"film {film_id} cannot fit beside its neighbours: the pitch is too small"
                 )

@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from labflow.filmids import film_id
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, point_segment_distance
 from labflow.protocols import FilmSet
-from labflow_sim.films import RANGES, FilmTruth, draw_film
+from labflow_sim.films import DROP_DIAMETERS_MM, RANGES, FilmTruth, SlidePreset, draw_film
 from labflow_sim.maps import SlideMaps, bilinear, raster_shape, rasterise
 from labflow_sim.outline import chord_radius
 
@@ -30,11 +30,15 @@ _GLASS_MARGIN_MM = 4.0  # glass beyond the outermost films' cells
 
 
 class SlideConfig(BaseModel):
-    """What may be chosen about a slide: its layout and seed. The physics ranges are fixed."""
+    """What may be chosen about a slide: its layout, seed and drop-size preset. The physics
+    ranges are fixed."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = Field(0, description="random seed; the same seed gives the same slide")
+    preset: SlidePreset = Field(
+        "paper", description="drop sizes: 'paper' (6.5-8.5 mm, three contacts fit) or "
+        "'small-drops' (4-8 mm, many films too small for three)")
     rows: int = Field(5, ge=1, le=99, description="grid rows (ids A, B, ..., Z, AA, ...)")
     cols: int = Field(7, ge=1, le=99, description="grid columns (ids 1, 2, ...)")
     pitch_mm: float = Field(10.0, ge=6.0, le=50.0, description="grid pitch")
@@ -185,6 +189,7 @@ class Slide:
             films.append(draw_film(
                 frng, film_id=film_id(r, c), index=k, row=r, col=c, composition=composition,
                 center=center, dented=j in dented, defective=j in defective,
+                diameter_mm=DROP_DIAMETERS_MM[cfg.preset],
                 fits=lambda o, placed=tuple(films): all(
                     o.min_distance(p.outline) >= _GAP_MM for p in placed),
             ))

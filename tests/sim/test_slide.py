@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from scipy.spatial import ConvexHull
 from scipy.stats import spearmanr
 
 from labflow.geometry import ContactRules, Pose, check_contact
-from labflow_sim.films import RANGES, median_g_ph
+from labflow_sim.films import DROP_DIAMETERS_MM, RANGES, median_g_ph
 from labflow_sim.maps import variation
 from labflow_sim.slide import Slide, SlideConfig
 from labflow_sim.truth import TruthLog, dump_truth, load_slide
@@ -77,12 +78,46 @@ def test_films_never_touch(slide):
 
 
 def test_shapes_stay_within_their_ranges(slides):
+    lo, hi = DROP_DIAMETERS_MM["paper"]  # the default preset
     for s in slides:
         for f in s.films:
-            assert 4.0 - 1e-9 <= f.outline.equivalent_diameter() <= 8.0 + 1e-9
+            assert lo - 1e-9 <= f.outline.equivalent_diameter() <= hi + 1e-9
             assert 1.0 <= f.outline.elongation() <= 1.4 + 1e-9
         elongations = [f.outline.elongation() for f in s.films]
         assert max(elongations) > 1.25  # the range is used, not just allowed
+
+
+def test_the_small_drops_preset_changes_the_sizes_and_nothing_else(slide):
+    small = Slide.generate(seed=0, preset="small-drops")
+    assert slide.config.preset == "paper" and DROP_DIAMETERS_MM["small-drops"] == (4.0, 8.0)
+    sizes = {name: np.array([f.outline.equivalent_diameter() for f in s.films])
+             for name, s in (("paper", slide), ("small-drops", small))}
+    assert sizes["paper"].min() >= 6.0 - 1e-9 and sizes["small-drops"].min() < 6.0
+    assert sizes["small-drops"].min() >= 4.0 - 1e-9 and sizes["small-drops"].max() <= 8.0 + 1e-9
+    for a, b in zip(slide.films, small.films, strict=True):  # the same draws otherwise
+        assert (a.id, a.composition, a.g_ph_base_s, a.dented) == (b.id, b.composition,
+                                                                b.g_ph_base_s, b.dented)
+    with pytest.raises(ValueError, match="preset"):
+        SlideConfig(preset="huge")
+
+
+def test_default_films_hold_three_contacts_and_small_drops_do_not():
+    """The default probe (4.5 mm, 0.5 mm clearances, yaw 0-44 deg) and the default predictor
+    fit three valid contacts on at least 97 % of default films (docs/simulator.md has the
+    figure over 40 slides); on the small-drops preset far fewer."""
+    pytest.importorskip("torch")
+    from labflow_sdcnn.bench.poses import sim_slide_masks
+    from labflow_sdcnn.commands import make_predictor
+
+    predictor = make_predictor("sdcnn")
+    share = {}
+    for preset in ("paper", "small-drops"):
+        masks = [m for seed in (11, 12, 13) for m in sim_slide_masks(seed, preset=preset)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "only 1 of 3 contacts fit": the point here
+            placed = [len(p) for p in predictor.predict(masks, 3)]
+        share[preset] = np.mean([n == 3 for n in placed])
+    assert share["paper"] >= 0.97 and share["small-drops"] < 0.8, share
 
 
 def _notch(outline) -> float:

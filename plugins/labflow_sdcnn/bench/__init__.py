@@ -25,6 +25,8 @@ class PosesBenchmark:
         parser.add_argument("--mix", default="held-out",
                             help="held-out, sim-like, or sim-slide (each trial one slide of the "
                             "simulator's film model; --films then caps the slide's 35)")
+        parser.add_argument("--slide-preset", default="paper",
+                            help="sim-slide's drop sizes: paper (default) or small-drops")
         parser.add_argument("--seed", type=int, default=0, help="first trial's seed offset")
         parser.add_argument("--reference", type=int, default=1000,
                             help="random-search N whose coverage is the reference (0: none)")

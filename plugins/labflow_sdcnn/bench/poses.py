@@ -29,16 +29,18 @@ def _fmt(values: list[float], digits: int = 3) -> str:
 SIM_SLIDE = "sim-slide"  # --mix: each trial is one slide from the simulator's film model
 
 
-def sim_slide_masks(seed: int, mm_per_px: float = 0.117, size: int = 200) -> list[np.ndarray]:
-    """The films of one simulated slide (``labflow_sim``, seed ``seed``), each as a binary
-    ``size`` x ``size`` crop at ``mm_per_px`` centred on the film, as the segmenter makes."""
+def sim_slide_masks(seed: int, mm_per_px: float = 0.117, size: int = 200,
+                    preset: str = "paper") -> list[np.ndarray]:
+    """The films of one simulated slide (``labflow_sim``, seed ``seed``, drop-size ``preset``),
+    each as a binary ``size`` x ``size`` crop at ``mm_per_px`` centred on the film, as the
+    segmenter makes."""
     import cv2
 
     from labflow_sim.slide import Slide, SlideConfig
 
     fine = 4  # rasterised 4x finer and averaged: a pixel is in when half of it is
     masks = []
-    for film in Slide.generate(SlideConfig(seed=seed)).films:
+    for film in Slide.generate(SlideConfig(seed=seed, preset=preset)).films:
         px = (np.asarray(film.outline.vertices) - film.center) / mm_per_px + size / 2
         canvas = np.zeros((size * fine, size * fine), np.float32)
         fine_px = px * fine - 0.5  # OpenCV's integer coordinates are pixel centres
@@ -72,6 +74,11 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.mix != SIM_SLIDE and (args.mix not in MIXES or args.mix == "train"):
         raise UsageError(f"--mix must be held-out, sim-like or {SIM_SLIDE}, got '{args.mix}'")
+    from labflow_sim.films import DROP_DIAMETERS_MM
+
+    if args.slide_preset not in DROP_DIAMETERS_MM:
+        raise UsageError(f"--slide-preset must be one of {', '.join(DROP_DIAMETERS_MM)}, "
+                         f"got '{args.slide_preset}'")
     if min(args.films, args.trials, args.k, args.threads, args.timing_films,
            args.repeats) < 1:
         raise UsageError("--films, --trials, --k, --threads, --repeats and --timing-films "
@@ -90,7 +97,7 @@ def _run(args: argparse.Namespace) -> int:
     all_k: dict[int, list[tuple[float, float]]] = {}
     def trial_masks(seed: int, n: int) -> list[np.ndarray]:
         if args.mix == SIM_SLIDE:
-            return sim_slide_masks(seed)[:n]
+            return sim_slide_masks(seed, preset=args.slide_preset)[:n]
         return [f.mask for f in make_films(MIXES[args.mix], n, seed)]
 
     timing_masks = trial_masks(HELD_OUT_SEED + args.seed, args.timing_films)
@@ -145,9 +152,13 @@ def _run(args: argparse.Namespace) -> int:
     if reference:
         rows.append([f"random-search N={args.reference} (ref)", "", "", "", "",
                      _fmt(ref_cov), "1", "", "", ""])
-    print(f"{args.trials} trial(s) x {args.films} {args.mix} films, k={args.k}, "
+    mix = f"{args.mix} ({args.slide_preset})" if args.mix == SIM_SLIDE else args.mix
+    print(f"{args.trials} trial(s) x {args.films} {mix} films, k={args.k}, "
           f"{args.threads} torch thread(s)")
     print(format_table(header, rows))
+    # Trials hold equal film counts, so the mean of the per-trial rates is the pooled rate.
+    print("films holding all k valid contacts, over every trial: " + ", ".join(
+        f"{n} {statistics.fmean(stats[n]['all']):.1%}" for n in names))
     if all_k:
         print(f"\nall-k-valid film rate, {names[0]} (raw / repaired):")
         print(format_table(["k", "raw", "repaired"],

@@ -84,6 +84,17 @@ class AnalysisHub:
         while self._tasks:
             await asyncio.gather(*list(self._tasks), return_exceptions=True)
 
+    def flagged_films(self) -> int:
+        """Films that any analyser flagged (its result's ``films`` rows with ``flagged``)."""
+        flagged = {
+            (batch, row.get("film"))
+            for batch, by_analyser in self.results.items()
+            for result in by_analyser.values()
+            for row in (result.get("films") or [] if isinstance(result, dict) else [])
+            if isinstance(row, dict) and row.get("flagged")
+        }
+        return len(flagged)
+
     def write(self, run_dir: Path) -> None:
         if self.results:
             text = json.dumps(self.results, indent=1, allow_nan=False)

@@ -73,6 +73,21 @@ class Target:
     pose: Pose
 
 
+@dataclass(frozen=True)
+class Unplaced:
+    """Contacts ``indices`` of film ``film`` were asked for, but no valid pose fitted there.
+
+    A pose-predicting stage emits one, ahead of its :class:`FilmSet`, for each film that got
+    fewer poses than asked; stages that do not know it pass it on, and the measure stage
+    records it with the batch's targets, so the run's counts add up.
+    """
+
+    film: str
+    indices: tuple[int, ...]
+    reason: str
+    batch: str = "0"
+
+
 @dataclass
 class Plan:
     """Targets in the order to visit them, from ``start``."""
@@ -328,7 +343,8 @@ class StageContext(Protocol):
     async def checkpoint(self) -> None: ...
     async def publish(self, kind: str, **data: Any) -> None: ...
     def record_films(self, batch: str, films: Sequence[Film]) -> None: ...
-    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]: ...
+    def record_targets(self, batch: str, targets: Sequence[Target],
+                       unplaced: Sequence[Unplaced] = ()) -> list[Target]: ...
     def done(self, batch: str) -> set[tuple[str, int]]: ...
     def set_total(self, n: int) -> None: ...
     def add_total(self, n: int) -> None: ...

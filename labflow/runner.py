@@ -188,13 +188,36 @@ def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
     tmp.replace(run_dir / "summary.json")
 
 
+def count_line(s: dict[str, Any]) -> str:
+    """What the run asked for and what became of it, adding up to ``planned``, e.g.
+    ``105 planned: 101 measured (101 valid), 4 unplaced (no room on film); 35 films``."""
+    touched = f"{s['measurements']} measured ({s['valid']} valid"
+    if s.get("flagged_contacts"):
+        touched += f", {s['flagged_contacts']} flagged"
+    parts = [touched + ")"]
+    for key, label in (("skipped", "skipped"), ("unplaced", "unplaced"),
+                       ("pending", "not reached")):
+        if s.get(key):
+            why = _top_reason(s.get("reasons", {}), key)
+            parts.append(f"{s[key]} {label}" + (f" ({why})" if why else ""))
+    films = f"; {s['films']} films" + (f", {s['flagged_films']} flagged"
+                                        if s.get("flagged_films") else "")
+    return f"{s['planned']} planned: " + ", ".join(parts) + films
+
+
+def _top_reason(reasons: dict[str, int], status: str) -> str:
+    """The commonest reason for ``status`` (``"status: why"`` keys), with how many others."""
+    mine = sorted(((n, key[len(status):].lstrip(": ")) for key, n in reasons.items()
+                   if key.startswith(status)), key=lambda nk: (-nk[0], nk[1]))
+    if not mine:
+        return ""
+    return mine[0][1] + (f"; +{len(mine) - 1} more" if len(mine) > 1 else "")
+
+
 def print_result(run_dir: Path, outcome: Outcome) -> None:
     s = outcome.summary
     print(f"run: {run_dir} ({s['state']})")
-    print(
-        f"measurements: {s['measurements']} ({s['valid']} valid, {s['skipped']} skipped, "
-        f"{s['flagged']} flagged) on {s['films']} films"
-    )
+    print(count_line(s))
     sim = f", {s['sim_s']:.1f} s simulated" if s.get("simulated") else ""
     print(f"time: {s['wall_s']:.1f} s wall{sim}, {s['per_hour']:.0f} measurements per hour")
     if outcome.error:

@@ -7,7 +7,9 @@ measured by ``labflow bench engine``.
 
 The store is generic: it keeps whatever arrays and scalar fields the end effector declared
 (its :class:`~labflow.protocols.MeasurementSchema` is saved with the run), plus the films and
-the planned targets, so a resumed run measures exactly the recorded poses.
+the planned targets, so a resumed run measures exactly the recorded poses. A target is
+``planned`` (a pose to touch) or ``unplaced`` (a contact asked for that no valid pose fitted,
+with the reason); the two together are what the run asked for, and survive a resume.
 """
 
 from __future__ import annotations
@@ -26,7 +28,15 @@ import numpy as np
 
 from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose, Region
-from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
+from labflow.protocols import (
+    ArraySpec,
+    FieldSpec,
+    Film,
+    Measurement,
+    MeasurementSchema,
+    Target,
+    Unplaced,
+)
 
 DB_NAME = "store.sqlite"
 _NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
@@ -45,6 +55,7 @@ CREATE TABLE IF NOT EXISTS film_regions (
 CREATE TABLE IF NOT EXISTS targets (
     batch TEXT NOT NULL, seq INTEGER NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
     x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
+    status TEXT NOT NULL DEFAULT 'planned', reason TEXT,
     PRIMARY KEY (batch, seq), UNIQUE (batch, film, idx));
 CREATE TABLE IF NOT EXISTS measurements (
     id INTEGER PRIMARY KEY, batch TEXT NOT NULL, film TEXT NOT NULL, idx INTEGER NOT NULL,
@@ -91,6 +102,7 @@ class Store:
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute(f"PRAGMA synchronous={level}")
             self.db.executescript(_SCHEMA)
+            _add_target_status(self.db)
         except sqlite3.DatabaseError as exc:
             self.db.close()
             raise damaged(self.path, exc) or exc from None
@@ -214,25 +226,52 @@ class Store:
         ]
 
     def targets(self, batch: str) -> list[Target]:
+        """The batch's planned targets (poses to touch), in the order to visit them."""
         rows = self.db.execute(
-            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? ORDER BY seq", (batch,)
+            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? AND status = 'planned' "
+            "ORDER BY seq", (batch,)
         )
         return [Target(f, i, Pose(x, y, yaw)) for f, i, x, y, yaw in rows]
 
-    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]:
-        """Keep a batch's planned targets; if some were kept already, return those instead.
+    def unplaced(self, batch: str | None = None) -> list[Unplaced]:
+        """Contacts asked for that no valid pose fitted, one per film and reason."""
+        rows = self.db.execute(
+            "SELECT batch, film, idx, COALESCE(reason, '') FROM targets WHERE status = "
+            "'unplaced' AND (? IS NULL OR batch = ?) ORDER BY batch, seq", (batch, batch)
+        )
+        grouped: dict[tuple[str, str, str], list[int]] = {}
+        for b, film, idx, reason in rows:
+            grouped.setdefault((b, film, reason), []).append(int(idx))
+        return [Unplaced(film, tuple(ix), reason, b) for (b, film, reason), ix in grouped.items()]
 
-        So a resumed run measures exactly the poses first planned, never a re-plan.
+    def record_targets(
+        self, batch: str, targets: Sequence[Target], unplaced: Sequence[Unplaced] = ()
+    ) -> list[Target]:
+        """Keep a batch's planned targets and its unplaced contacts, in one transaction; if
+        the batch was kept already, return its planned targets instead.
+
+        So a resumed run measures exactly the poses first planned, never a re-plan, and counts
+        the same unplaced contacts. An unplaced row has no pose: it holds the film's first
+        planned pose, or zeros (x, y and yaw are required columns), and is never visited.
         """
-        kept = self.targets(batch)
-        if kept:
-            return kept
+        if self.db.execute("SELECT 1 FROM targets WHERE batch = ? LIMIT 1", (batch,)).fetchone():
+            return self.targets(batch)
+        first = {t.film: t.pose for t in reversed(targets)}
         with self._tx():
             for seq, t in enumerate(targets):
                 self.db.execute(
-                    "INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?, 'planned', NULL)",
                     (batch, seq, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg),
                 )
+            seq = len(targets)
+            for u in unplaced:
+                pose = first.get(u.film, Pose(0.0, 0.0, 0.0))
+                for idx in u.indices:
+                    self.db.execute(
+                        "INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?, 'unplaced', ?)",
+                        (batch, seq, u.film, idx, pose.x, pose.y, pose.theta_deg, u.reason),
+                    )
+                    seq += 1
         return list(targets)
 
     # --- measurements -----------------------------------------------------------------------
@@ -328,26 +367,46 @@ class Store:
             "SELECT status, COALESCE(reason, ''), COUNT(*) FROM measurements "
             "WHERE status != 'measured' GROUP BY status, reason"
         )
-        for status, reason, n in rows:
+        unplaced = self.db.execute(
+            "SELECT 'unplaced', COALESCE(reason, ''), COUNT(*) FROM targets "
+            "WHERE status = 'unplaced' GROUP BY reason"
+        )
+        for status, reason, n in [*rows, *unplaced]:
             text = _NUMBER.sub("#", reason) or "no reason given"
             key = text if text.startswith(status) else f"{status}: {text}"
             tally[key] = tally.get(key, 0) + int(n)
         return dict(sorted(tally.items()))
 
     def counts(self) -> dict[str, int]:
-        total, valid = self.db.execute(
-            "SELECT COUNT(*), COALESCE(SUM(valid), 0) FROM measurements"
-        ).fetchone()
+        """What the run asked for and what became of it.
+
+        ``planned`` (every contact asked for) = ``measurements`` (touched: measured, flagged
+        or failed) + ``skipped`` (refused before touchdown) + ``unplaced`` (no valid pose
+        fitted) + ``pending`` (not reached yet: 0 once a run has finished).
+        """
         by_status = dict(
             self.db.execute("SELECT status, COUNT(*) FROM measurements GROUP BY status")
         )
+        valid = self.db.execute("SELECT COALESCE(SUM(valid), 0) FROM measurements").fetchone()[0]
+        by_target = dict(self.db.execute("SELECT status, COUNT(*) FROM targets GROUP BY status"))
         films = self.db.execute("SELECT COUNT(*) FROM films").fetchone()[0]
+        skipped = int(by_status.get("skipped", 0))
+        touched = sum(int(n) for status, n in by_status.items() if status != "skipped")
+        unplaced = int(by_target.get("unplaced", 0))
+        # A measurement a stage made without recording its target was asked for too.
+        planned = self.db.execute(
+            "SELECT COUNT(*) FROM (SELECT batch, film, idx FROM targets "
+            "UNION SELECT batch, film, idx FROM measurements)"
+        ).fetchone()[0]
         return {
-            "measurements": int(total),
+            "planned": int(planned),
+            "measurements": touched,
             "valid": int(valid),
             "films": int(films),
-            "skipped": int(by_status.get("skipped", 0)),
-            "flagged": int(by_status.get("flagged", 0)),
+            "skipped": skipped,
+            "unplaced": unplaced,
+            "pending": int(planned) - touched - skipped - unplaced,
+            "flagged_contacts": int(by_status.get("flagged", 0)),
             "failed": int(by_status.get("failed", 0)),
         }
 
@@ -404,6 +463,14 @@ class Store:
 
     def _tx(self) -> Any:
         return _Transaction(self.db)
+
+
+def _add_target_status(db: sqlite3.Connection) -> None:
+    """A store made before targets had a status gets the columns (every old row: planned)."""
+    columns = {row[1] for row in db.execute("PRAGMA table_info(targets)")}
+    if "status" not in columns:
+        db.execute("ALTER TABLE targets ADD COLUMN status TEXT NOT NULL DEFAULT 'planned'")
+        db.execute("ALTER TABLE targets ADD COLUMN reason TEXT")
 
 
 class _Transaction:

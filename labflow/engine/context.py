@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labflow.errors import StageError
-from labflow.protocols import Event, Film, Measurement, Target
+from labflow.protocols import Event, Film, Measurement, Target, Unplaced
 
 if TYPE_CHECKING:
     from labflow.engine.graph import StageNode
@@ -65,8 +65,9 @@ class EngineContext:
         self._engine.store.record_films(batch, films)
         self._engine.analysis.films(batch, films)
 
-    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]:
-        recorded = self._engine.store.record_targets(batch, targets)
+    def record_targets(self, batch: str, targets: Sequence[Target],
+                       unplaced: Sequence[Unplaced] = ()) -> list[Target]:
+        recorded = self._engine.store.record_targets(batch, targets, unplaced)
         self._engine.analysis.targets(batch, recorded)
         return recorded
 

@@ -73,6 +73,8 @@ class StageGraph:
                 + (f" <{devices}>" if devices else "")
                 + (f": {text}" if text else "")
             )
+        if self.planned_contacts is not None:  # the run's summary.json counts the same
+            lines.append(f"planned contacts: {self.planned_contacts}")
         lines.append(f"estimated duration: {_duration(total) if total else 'unknown'}")
         return "\n".join(lines)
 

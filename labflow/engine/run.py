@@ -339,6 +339,8 @@ class Engine:
         hours = (sim if self.clock.simulated else wall) / 3600
         summary: dict[str, Any] = {
             **counts,
+            "flagged_films": self.analysis.flagged_films(),
+            "flagged": counts["flagged_contacts"],  # the old name: an alias for one release
             "wall_s": round(wall, 3),
             "sim_s": round(sim, 3),
             "per_hour": round(counts["measurements"] / hours, 2) if hours > 0 else 0.0,

@@ -4,7 +4,10 @@ Each :class:`~labflow.protocols.FilmSet` arriving carries films with a binary ``
 ``crop_frame`` (a :class:`~labflow.geometry.PixelFrame`) that maps the crop's pixels to robot
 mm. The stage predicts k poses per crop, maps them to the robot frame, keeps those that pass
 the core check against the film's own region, and emits the FilmSet with ``poses`` filled in.
-Anything else in the inbox passes through untouched.
+A film that got fewer than k poses is announced first, as an
+:class:`~labflow.protocols.Unplaced` item per reason, so the measure stage counts the contacts
+that were asked for and could not be placed. Anything else in the inbox passes through
+untouched.
 """
 
 from __future__ import annotations
@@ -58,15 +61,34 @@ class PredictPosesStage:
 
     def predict(self, films: list[Any], log: Any = None) -> dict[str, list[Any]]:
         """Robot-frame poses per film id; films without a crop get none (logged)."""
+        return self.place(films, log=log)[0]
+
+    def place(self, films: list[Any], batch: str = "0", log: Any = None
+              ) -> tuple[dict[str, list[Any]], list[Any]]:
+        """Robot-frame poses per film id, and the contacts that could not be placed.
+
+        Kept poses take indices 0, 1, ...; the rest of the film's k are unplaced, each
+        :class:`~labflow.protocols.Unplaced` naming why: the film has no crop, no room on
+        the film (the predictor fitted fewer), or the pose failed on the film's region.
+        """
         from labflow.geometry import ContactRules, check_contacts
+        from labflow.protocols import Unplaced
 
         out: dict[str, list[Any]] = {}
+        unplaced: list[Unplaced] = []
+
+        def shortfall(film_id: str, start: int, count: int, reason: str) -> None:
+            if count > 0:
+                unplaced.append(Unplaced(film_id, tuple(range(start, start + count)), reason,
+                                         batch))
+
         groups: dict[float, list[Any]] = {}
         for film in films:
             if film.crop is None or film.crop_frame is None:
                 if log:
                     log.warning("film %s has no crop: no poses predicted", film.id)
                 out[film.id] = []
+                shortfall(film.id, 0, self.k, "film has no crop")
                 continue
             groups.setdefault(float(film.crop_frame.mm_per_px), []).append(film)
         for scale, group in groups.items():
@@ -90,7 +112,10 @@ class PredictPosesStage:
                     if log:
                         log.warning("film %s: %s", film.id, note)
                 out[film.id] = kept
-        return out
+                shortfall(film.id, len(kept), len(poses) - len(kept),
+                          "failed on the film's region")
+                shortfall(film.id, len(poses), self.k - len(poses), "no room on film")
+        return out, unplaced
 
     async def run(
         self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Callable[[Any], Awaitable[None]]
@@ -102,7 +127,10 @@ class PredictPosesStage:
         async for item in inbox:
             if isinstance(item, FilmSet):
                 # CPU work off the event loop, so devices keep being served meanwhile.
-                poses = await asyncio.to_thread(self.predict, item.films, ctx.log)
+                poses, unplaced = await asyncio.to_thread(self.place, item.films, item.batch,
+                                                          ctx.log)
                 item.poses.update(poses)
                 await ctx.publish("poses", batch=item.batch, poses=item.poses)
+                for u in unplaced:  # ahead of the films, so they reach the measure stage first
+                    await emit(u)
             await emit(item)

@@ -3,7 +3,8 @@
 Before touchdown each pose is checked with the core contact check against its film's region
 and the contacts already accepted on that film; a pose that fails is never touched and is
 stored as skipped with its reason. Targets with a committed measurement (a resumed run) are
-skipped without moving.
+skipped without moving. :class:`~labflow.protocols.Unplaced` items (contacts asked for that no
+pose fitted) are kept with the batch's targets, so ``summary.json`` counts them.
 """
 
 from __future__ import annotations
@@ -14,7 +15,15 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict
 
 from labflow.geometry import Pose, check_contact
-from labflow.protocols import Film, FilmSet, HasContactRules, Measurement, Plan, Target
+from labflow.protocols import (
+    Film,
+    FilmSet,
+    HasContactRules,
+    Measurement,
+    Plan,
+    Target,
+    Unplaced,
+)
 
 
 class MeasureParams(BaseModel):
@@ -48,13 +57,16 @@ class MeasureStage:
         if inbox is None:
             raise ValueError("the measure stage needs an upstream stage that plans targets")
         films: dict[tuple[str, str], Film] = {}
+        unplaced: dict[str, list[Unplaced]] = {}  # by batch, until its plan arrives
         async for item in inbox:
             if isinstance(item, FilmSet):
                 await self._add_films(ctx, item.batch, item.films, item.image, films)
+            elif isinstance(item, Unplaced):
+                unplaced.setdefault(item.batch, []).append(item)
             elif isinstance(item, Plan):
                 if item.films:
                     await self._add_films(ctx, item.batch, item.films, None, films)
-                await self._measure_plan(ctx, item, films, emit)
+                await self._measure_plan(ctx, item, films, unplaced.pop(item.batch, []), emit)
 
     async def _add_films(
         self, ctx: Any, batch: str, new: list[Film], image: Any, films: dict[tuple[str, str], Film]
@@ -71,9 +83,10 @@ class MeasureStage:
         ctx: Any,
         plan: Plan,
         films: dict[tuple[str, str], Film],
+        unplaced: list[Unplaced],
         emit: Callable[[Any], Awaitable[None]],
     ) -> None:
-        targets = ctx.record_targets(plan.batch, plan.targets)
+        targets = ctx.record_targets(plan.batch, plan.targets, unplaced)
         done = ctx.done(plan.batch)
         ctx.add_total(len(targets) - len(done))
         rules = ctx.effector.rules if isinstance(ctx.effector, HasContactRules) else None

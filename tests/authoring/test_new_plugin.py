@@ -33,7 +33,9 @@ def test_the_generated_effector_recipe_runs_from_the_command_line(authoring_plug
                               "--out", out, "--time-scale", "inf")
     assert done.returncode == 0, done.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert (summary["measurements"], summary["valid"], summary["skipped"]) == (4, 3, 1)
+    # 4 planned: 3 measured, all valid, and 1 skipped (measurements count touched contacts)
+    assert (summary["planned"], summary["measurements"], summary["valid"],
+            summary["skipped"]) == (4, 3, 3, 1)
 
 
 def _refusal(capsys, *args: str) -> str:

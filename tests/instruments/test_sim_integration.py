@@ -93,7 +93,9 @@ def test_smoke_recipe_results(smoke):
     outcome, _, ms = smoke
     assert outcome.state.value == "finished", outcome.error
     s = outcome.summary
-    assert (s["measurements"], s["valid"], s["skipped"], s["films"]) == (4, 3, 1, 3)
+    # 4 planned: 3 touched (all valid) and 1 skipped; measurements count touched contacts.
+    assert (s["planned"], s["measurements"], s["valid"], s["skipped"], s["films"]) == (
+        4, 3, 3, 1, 3)
     off = [m for m in ms if m.status == "skipped"]
     assert len(off) == 1 and off[0].film == "E7" and "leaves the film" in off[0].reason
     assert missing(off[0].fields.get("g_ph_S"))  # never a G_ph for a pose never touched

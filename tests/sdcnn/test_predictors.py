@@ -12,7 +12,7 @@ import torch
 from sdcnn_helpers import MM_PER_PX, disc
 
 from labflow.geometry import ContactRules, MaskRegion, PixelFrame, check_contacts
-from labflow.protocols import Film, FilmSet
+from labflow.protocols import Film, FilmSet, Unplaced
 from labflow_sdcnn.metrics import evaluate
 from labflow_sdcnn.network import parameter_count
 from labflow_sdcnn.predictors import DEFAULT_WEIGHTS
@@ -131,8 +131,10 @@ def test_predict_poses_stage_fills_robot_frame_poses(shipped):
         return out
 
     out = asyncio.run(go())
-    assert out[1] == "passes through"
-    poses = out[0].poses
+    # The film without a crop is announced as unplaced, ahead of the film set.
+    assert out[0] == Unplaced("nocrop", (0, 1, 2), "film has no crop")
+    assert out[2] == "passes through"
+    poses = out[1].poses
     assert poses["nocrop"] == []
     for film in films[:2]:
         assert len(poses[film.id]) == 3

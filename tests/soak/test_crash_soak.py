@@ -33,7 +33,8 @@ def test_sigkill_at_ten_random_moments_then_resume_measures_each_pose_once(tmp_p
     assert report.resume_rc == 0, report.resume_err
     assert set(report.final) == expected and len(report.final) == len(expected)
     assert report.summary["state"] == "finished"
-    assert report.summary["measurements"] == len(expected)
+    s = report.summary  # measurements count touched contacts; skipped ones are rows too
+    assert s["measurements"] + s["skipped"] == len(expected) == s["planned"]
 
 
 def _events(truth: Path) -> list[dict]:

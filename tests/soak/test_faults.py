@@ -47,7 +47,7 @@ def test_every_pose_is_measured_flagged_or_skipped_with_its_reason(run):
         assert status in ("measured", "flagged", "skipped")
         assert (status == "measured") == (not reason), (status, reason)
         by_status[status] = by_status.get(status, 0) + 1
-    assert summary["measurements"] == len(targets)
+    assert summary["measurements"] + summary["skipped"] == len(targets) == summary["planned"]
     for status in ("flagged", "skipped"):
         assert summary[status] == by_status.get(status, 0)
     assert sum(summary["reasons"].values()) == len(rows) - by_status.get("measured", 0)

@@ -102,7 +102,7 @@ def run_campaign(recipe: Path, slides: int, out: Path, poll_s: float = 0.2,
         raise UsageError(f"the campaign run failed (exit {child.returncode}): "
                          f"{err.strip().splitlines()[-1] if err.strip() else 'no output'}")
     summary = json.loads(summary_path.read_text())
-    total = summary["measurements"]
+    total = summary["measurements"] + summary.get("skipped", 0)  # rows stored, as sampled
     tenths = [next((s for s in samples if s[0] >= k / 10 * total), (0, math.nan, math.nan))
               for k in range(1, 11)]
     at_end = max((s[1] for s in samples), default=math.nan)

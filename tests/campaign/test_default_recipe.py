@@ -79,9 +79,13 @@ def test_photoconductance_rises_with_composition(run):
 
 
 def test_the_run_prints_its_directory_and_a_three_line_summary(run):
-    *_, stdout = run
+    summary, *_, stdout = run
     lines = stdout.strip().splitlines()
-    assert lines[-3].startswith("run: ") and lines[-2].startswith("measurements: ")
+    # The counts line (changed on purpose by issue 21) is what summary.json counts.
+    assert lines[-3].startswith("run: ")
+    assert lines[-2].startswith(f"{summary['planned']} planned: {summary['measurements']} "
+                                f"measured ({summary['valid']} valid")
+    assert summary["planned"] == 24 and summary["unplaced"] == summary["skipped"] == 0
     assert lines[-1].startswith("time: ")
 
 

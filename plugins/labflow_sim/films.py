@@ -262,7 +262,9 @@ def draw_film(
             diameter *= 0.97
             if diameter < diameter_mm[0]:
                 raise ValueError(
-                    f"film {film_id} cannot fit beside its neighbours: the pitch is too small"
+                    f"film {film_id} cannot fit beside its neighbours: the pitch is too small "
+                    f"for {diameter_mm[0]:g}-{diameter_mm[1]:g} mm drops (preset small-drops "
+                    "fits tighter pitches)"
                 )
         outline = shape_outline(center, diameter, shape)
 

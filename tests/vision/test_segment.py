@@ -44,8 +44,9 @@ def test_other_looks_score_above_the_floors(slide, look):
 
 
 def test_films_that_nearly_touch_are_kept_apart():
-    # A 6.5 mm pitch leaves 4-8 mm drops barely 0.5 mm apart.
-    slide = Slide.generate(SlideConfig(seed=4, rows=3, cols=4, pitch_mm=6.5))
+    # A 6.5 mm pitch leaves 4-8 mm drops (the small-drops preset) barely 0.5 mm apart.
+    slide = Slide.generate(SlideConfig(seed=4, rows=3, cols=4, pitch_mm=6.5,
+                                       preset="small-drops"))
     camera = SimCamera(slide)
     gaps = [a.outline.min_distance(b.outline) for i, a in enumerate(slide.films)
             for b in slide.films[i + 1:]]

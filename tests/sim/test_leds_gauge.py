@@ -80,7 +80,8 @@ def test_the_gauge_reads_the_height_and_scans_the_thickness(run_lab, place, line
         centre = lab.gantry.probe().pose
         out["h"] = await gauge.ask("H?")
         out["h_truth"] = lab.slide.surface_z(centre.x, centre.y) - (z - 0.5)
-        length, n = 3.0 * film.outline.r_max, 121
+        # Across the film onto glass both sides, within the gauge's 12 mm stroke.
+        length, n = min(3.0 * film.outline.r_max, 12.0), 121
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         assert await gauge.ask("SPEED 2") == "OK"

@@ -6,7 +6,9 @@ Every measurement is committed, in one transaction with its arrays, before the e
 
 The store is generic: it keeps whatever arrays and scalar fields the end effector declared
 (its :class:`~labflow.protocols.MeasurementSchema` is saved with the run), plus the films and
-the planned targets, so a resumed run measures exactly the recorded poses.
+the planned targets, so a resumed run measures exactly the recorded poses. A target is
+``planned`` (a pose to touch) or ``unplaced`` (a contact asked for that no valid pose fitted,
+with the reason); the two together are what the run asked for, and survive a resume.
 """
 
 from __future__ import annotations
@@ -23,7 +25,15 @@ from typing import Any
 import numpy as np
 
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose, Region
-from labflow.protocols import ArraySpec, FieldSpec, Film, Measurement, MeasurementSchema, Target
+from labflow.protocols import (
+    ArraySpec,
+    FieldSpec,
+    Film,
+    Measurement,
+    MeasurementSchema,
+    Target,
+    Unplaced,
+)
 from labflow.storage import Backend, Execute, StoreError, is_postgresql, mask
 from labflow.storage.sqlite import damaged
 
@@ -184,23 +194,49 @@ class Store:
         ]
 
     def targets(self, batch: str) -> list[Target]:
+        """The batch's planned targets (poses to touch), in the order to visit them."""
         rows = self._rows(
-            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? ORDER BY seq", (batch,)
+            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? AND status = 'planned' "
+            "ORDER BY seq", (batch,)
         )
         return [Target(f, i, Pose(x, y, yaw)) for f, i, x, y, yaw in rows]
 
-    def record_targets(self, batch: str, targets: Sequence[Target]) -> list[Target]:
-        """Keep a batch's planned targets; if some were kept already, return those instead.
+    def unplaced(self, batch: str | None = None) -> list[Unplaced]:
+        """Contacts asked for that no valid pose fitted, one per film and reason."""
+        where, params = ("", ()) if batch is None else (" AND batch = ?", (batch,))
+        rows = self._rows(
+            "SELECT batch, film, idx, COALESCE(reason, '') FROM targets "
+            f"WHERE status = 'unplaced'{where} ORDER BY batch, seq", params
+        )
+        grouped: dict[tuple[str, str, str], list[int]] = {}
+        for b, film, idx, reason in rows:
+            grouped.setdefault((b, film, reason), []).append(int(idx))
+        return [Unplaced(film, tuple(ix), reason, b) for (b, film, reason), ix in grouped.items()]
 
-        So a resumed run measures exactly the poses first planned, never a re-plan.
+    def record_targets(
+        self, batch: str, targets: Sequence[Target], unplaced: Sequence[Unplaced] = ()
+    ) -> list[Target]:
+        """Keep a batch's planned targets and its unplaced contacts, in one transaction; if
+        the batch was kept already, return its planned targets instead.
+
+        So a resumed run measures exactly the poses first planned, never a re-plan, and counts
+        the same unplaced contacts. An unplaced row has no pose: it holds the film's first
+        planned pose, or zeros (x, y and yaw are required columns), and is never visited.
         """
-        kept = self.targets(batch)
-        if kept:
-            return kept
+        if self._rows("SELECT 1 FROM targets WHERE batch = ? LIMIT 1", (batch,)):
+            return self.targets(batch)
+        first = {t.film: t.pose for t in reversed(targets)}
         with self._tx() as run:
             for seq, t in enumerate(targets):
-                run("INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?)",
+                run("INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?, 'planned', NULL)",
                     (batch, seq, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg))
+            seq = len(targets)
+            for u in unplaced:
+                pose = first.get(u.film, Pose(0.0, 0.0, 0.0))
+                for idx in u.indices:
+                    run("INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?, 'unplaced', ?)",
+                        (batch, seq, u.film, idx, pose.x, pose.y, pose.theta_deg, u.reason))
+                    seq += 1
         return list(targets)
 
     # --- measurements -----------------------------------------------------------------------
@@ -295,23 +331,44 @@ class Store:
             "SELECT status, COALESCE(reason, ''), COUNT(*) FROM measurements "
             "WHERE status != 'measured' GROUP BY status, reason"
         )
-        for status, reason, n in rows:
+        unplaced = self._rows(
+            "SELECT 'unplaced', COALESCE(reason, ''), COUNT(*) FROM targets "
+            "WHERE status = 'unplaced' GROUP BY reason"
+        )
+        for status, reason, n in [*rows, *unplaced]:
             text = _NUMBER.sub("#", reason) or "no reason given"
             key = text if text.startswith(status) else f"{status}: {text}"
             tally[key] = tally.get(key, 0) + int(n)
         return dict(sorted(tally.items()))
 
     def counts(self) -> dict[str, int]:
-        ((total, valid),) = self._rows(
-            "SELECT COUNT(*), COALESCE(SUM(valid), 0) FROM measurements")
+        """What the run asked for and what became of it.
+
+        ``planned`` (every contact asked for) = ``measurements`` (touched: measured, flagged
+        or failed) + ``skipped`` (refused before touchdown) + ``unplaced`` (no valid pose
+        fitted) + ``pending`` (not reached yet: 0 once a run has finished).
+        """
         by_status = dict(self._rows("SELECT status, COUNT(*) FROM measurements GROUP BY status"))
+        ((valid,),) = self._rows("SELECT COALESCE(SUM(valid), 0) FROM measurements")
+        by_target = dict(self._rows("SELECT status, COUNT(*) FROM targets GROUP BY status"))
         films = self._rows("SELECT COUNT(*) FROM films")[0][0]
+        skipped = int(by_status.get("skipped", 0))
+        touched = sum(int(n) for status, n in by_status.items() if status != "skipped")
+        unplaced = int(by_target.get("unplaced", 0))
+        # A measurement a stage made without recording its target was asked for too.
+        ((planned,),) = self._rows(
+            "SELECT COUNT(*) FROM (SELECT batch, film, idx FROM targets "
+            "UNION SELECT batch, film, idx FROM measurements) AS asked"
+        )
         return {
-            "measurements": int(total),
+            "planned": int(planned),
+            "measurements": touched,
             "valid": int(valid),
             "films": int(films),
-            "skipped": int(by_status.get("skipped", 0)),
-            "flagged": int(by_status.get("flagged", 0)),
+            "skipped": skipped,
+            "unplaced": unplaced,
+            "pending": int(planned) - touched - skipped - unplaced,
+            "flagged_contacts": int(by_status.get("flagged", 0)),
             "failed": int(by_status.get("failed", 0)),
         }
 

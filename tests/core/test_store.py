@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose
-from labflow.protocols import Film, Measurement
+from labflow.migrations import migrations
+from labflow.protocols import Film, Measurement, Target
 from labflow.store import Store, StoreError
 
 
@@ -114,15 +115,18 @@ def test_a_reopened_store_resumes_where_it_stopped(tmp_path, open_store):
     store.end_session(1.0, 10.0, "finished")
     assert store.totals() == (3.0, 40.0)
     assert store.reasons() == {"skipped: no reason given": 1}
-    assert store.counts() == {"measurements": 2, "valid": 1, "films": 0, "skipped": 1,
-                              "flagged": 0, "failed": 0}
+    # Four asked for: one measured, one skipped before touchdown, two not reached yet.
+    assert store.counts() == {"planned": 4, "measurements": 1, "valid": 1, "films": 0,
+                              "skipped": 1, "unplaced": 0, "pending": 2,
+                              "flagged_contacts": 0, "failed": 0}
     store.close()
 
 
 def test_a_store_newer_than_this_labflow_is_refused_in_one_line(tmp_path):
     Store(tmp_path).close()
     db = sqlite3.connect(tmp_path / "store.sqlite")
-    assert db.execute("PRAGMA user_version").fetchone() == (1,)  # migrations applied
+    applied = len(migrations("sqlite"))
+    assert db.execute("PRAGMA user_version").fetchone() == (applied,)  # migrations applied
     db.execute("PRAGMA user_version = 99")
     db.close()
     with pytest.raises(StoreError, match="schema is version 99, newer than this labflow") as e:
@@ -130,14 +134,17 @@ def test_a_store_newer_than_this_labflow_is_refused_in_one_line(tmp_path):
     assert "\n" not in str(e.value)
 
 
-def test_an_existing_store_from_before_migrations_opens_unchanged(tmp_path):
-    """A store made before versioned migrations (user_version 0) is at version 1 as it is."""
-    Store(tmp_path).close()
+def test_an_existing_store_from_before_migrations_opens_and_is_upgraded(tmp_path):
+    """A store made before versioned migrations (user_version 0, the tables of 0001) keeps
+    what it holds, and its targets, which had no status then, read back as planned."""
     db = sqlite3.connect(tmp_path / "store.sqlite")
-    db.execute("PRAGMA user_version = 0")
+    db.executescript(migrations("sqlite")[0].sql)
     db.execute("INSERT INTO meta VALUES ('name', '\"old\"')")
+    db.execute("INSERT INTO targets VALUES ('b', 0, 'A1', 0, 1.0, 2.0, 3.0)")
     db.commit()
     db.close()
     store = Store(tmp_path)
     assert store.meta("name") == "old"
+    assert store.targets("b") == [Target("A1", 0, Pose(1.0, 2.0, 3.0))]
+    assert store.counts()["planned"] == 1
     store.close()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from labflow.migrations import migrations
 from labflow.store import Store, StoreError
 from labflow.testing.postgres import PASSWORD
 
@@ -48,7 +49,7 @@ def test_a_recipe_keeps_its_run_in_postgresql_with_credentials_from_pg_variables
     with psycopg.connect(url) as db:
         rows = db.execute('SELECT film, idx FROM "run:station-1".measurements').fetchall()
         version = db.execute('SELECT max(version) FROM "run:station-1".schema_version')
-        assert version.fetchone() == (1,)
+        assert version.fetchone() == (len(migrations("postgresql")),)  # every one applied
     assert sorted(rows) == [(f, i) for f in ("A1", "A2") for i in range(6)]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["measurements"] == 12 and summary["state"] == "finished"

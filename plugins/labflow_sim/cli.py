@@ -123,6 +123,10 @@ class FixturesAction:
         p.add_argument("--points", type=int, default=15, help="point pairs (default 15)")
         p.add_argument("--noise-mm", type=float, default=0.05,
                        help="robot-side noise of the point pairs (default 0.05)")
+        p.add_argument("--mark-noise-px", type=float, default=0.0,
+                       help="image-side detection noise of the marks, RMS px (default 0: "
+                       "exact, as the shipped simulated-bench calibration was made; a "
+                       "realistic bench: 0.3)")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_sim.fixtures import checkerboard_views, point_pairs
@@ -133,6 +137,8 @@ class FixturesAction:
             raise UsageError(f"--points must be 4..1000, not {args.points}")
         if not args.noise_mm >= 0:
             raise UsageError(f"--noise-mm must be >= 0, not {args.noise_mm}")
+        if not args.mark_noise_px >= 0:
+            raise UsageError(f"--mark-noise-px must be >= 0, not {args.mark_noise_px}")
         out = output_dir(args.out, "output directory")
         slide, camera = world(args)
         seed = slide.config.seed
@@ -142,7 +148,8 @@ class FixturesAction:
             raise UsageError(str(exc)) from None
         for i, view in enumerate(views):
             _write_image(out / f"checkerboard_{i:02d}.png", view.image)
-        pairs = point_pairs(camera.model, args.points, args.noise_mm, seed=seed)
+        pairs = point_pairs(camera.model, args.points, args.noise_mm, seed=seed,
+                            mark_noise_px=args.mark_noise_px)
         doc = {"pattern": [9, 6], "square_mm": 5.0, **pairs.as_dict()}
         (out / "points.json").write_text(json.dumps(doc, indent=1))
         (out / "camera.json").write_text(json.dumps(camera.model.truth(), indent=1))

@@ -10,6 +10,7 @@
     profilometer: {range_mm: 1.0}                               # gauge.GaugeConfig
     faults: {rates: {marlin: {corrupt: 0.01}},                  # faults.FaultsConfig
              events: [{device: marlin, kind: disconnect, at_s: 60, duration_s: 2}]}
+    bench:  realistic      # or ideal, or {preset: ideal, arm_length_error_mm: 0.4} (realism)
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from labflow_sim.gauge import GaugeConfig
 from labflow_sim.keithley import KeithleyConfig
 from labflow_sim.leds import LedConfig
 from labflow_sim.marlin import MarlinConfig
+from labflow_sim.realism import BenchConfig, BenchErrors
 from labflow_sim.render import LOOKS, Look, random_look
 from labflow_sim.slide import SlideConfig
 
@@ -48,6 +50,9 @@ class SimConfig(BaseModel):
     leds: LedConfig = Field(default_factory=LedConfig)
     profilometer: GaugeConfig = Field(default_factory=GaugeConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    bench: BenchConfig = Field(
+        default_factory=BenchConfig, description="a real bench's errors (realistic), none "
+        "(ideal), or {preset: ..., <error>: value} with per-error overrides")
 
     @field_validator("look")
     @classmethod
@@ -63,6 +68,10 @@ class SimConfig(BaseModel):
         if self.look == "random":
             return random_look(np.random.default_rng([seed, 0x100C]))
         return LOOKS[self.look]
+
+    def resolve_bench(self, seed: int) -> BenchErrors:
+        """The bench's errors, drawn for lab ``seed`` where the preset draws them."""
+        return self.bench.draw(seed)
 
 
 def load_sim_config(path: str | Path) -> SimConfig:

@@ -4,7 +4,9 @@
   They are rendered with the same lens, lighting, dust, blur and sensor noise as the slide.
 * About 15 image/robot point pairs around the field: marks on the slide plane that the user
   jogs the probe onto; the robot side carries the jogging error (sigma 0.05 mm by default),
-  the image side is the exact raw (distorted) pixel position of each mark.
+  the image side is the raw (distorted) pixel position at which each mark is detected: its
+  exact projection, plus the detection noise of a real bench (``mark_noise_px`` RMS per
+  axis; the realistic bench's is 0.3 px, ``realism``).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ class CheckerboardView:
 class PointPairs:
     """Image/robot coordinate pairs on the plane at height ``z_mm``."""
 
-    image_px: np.ndarray  # (n, 2) raw (distorted) pixels
+    image_px: np.ndarray  # (n, 2) raw (distorted) pixels, as detected
     robot_mm: np.ndarray  # (n, 2) as the user recorded them (noisy)
     robot_true_mm: np.ndarray  # (n, 2) exact
     z_mm: float
@@ -153,8 +155,9 @@ def checkerboard_views(
 
 
 def point_pairs(model: CameraModel, n: int = 15, noise_mm: float = 0.05, seed: int = 0,
-                margin: float = 0.06) -> PointPairs:
-    """``n`` marks spread over the field (a jittered grid), as image/robot pairs."""
+                margin: float = 0.06, mark_noise_px: float = 0.0) -> PointPairs:
+    """``n`` marks spread over the field (a jittered grid), as image/robot pairs; each mark
+    is detected ``mark_noise_px`` (RMS per axis) off its exact projection."""
     if n < 4:
         raise ValueError("a homography needs at least 4 point pairs")
     rng = np.random.default_rng(seed)
@@ -171,4 +174,7 @@ def point_pairs(model: CameraModel, n: int = 15, noise_mm: float = 0.05, seed: i
     robot_true = model.pixel_to_robot(px_guess)
     image_px = model.robot_to_pixel(robot_true)
     robot = robot_true + rng.normal(0.0, noise_mm, robot_true.shape)
+    if mark_noise_px:  # its own stream: the robot side stays as it was without it
+        marks = np.random.default_rng([seed, 0x3A2C])
+        image_px = image_px + marks.normal(0.0, mark_noise_px, image_px.shape)
     return PointPairs(image_px, robot, robot_true, model.plane_z, noise_mm)

@@ -11,12 +11,20 @@ The tips are spring loaded. The circuit closes when every tip rests on a surface
 bare glass, or the bed off the glass); driving further down compresses them, and past
 ``damage_mm`` of overtravel the film under the line is scratched. Moving in XY or yaw while a
 tip touches drags it across the film. All of it is written to the truth log when it happens.
+
+The mechanics are a real bench's (``realism``): the true contact pose comes from the axes'
+scale, non-orthogonality and backlash and the yaw head's true arm, zero and contact line, and
+the probe height drifts with time; the slide lies on the bed as its last exchange put it. So
+``ProbeState.pose`` and the tips are on the slide as it was imaged, where the slide's truth
+is. Each touchdown makes a :class:`~labflow_sim.realism.Contact`; ``on_contact`` hears, at
+each lift, what the touchdown really did (``contacts.jsonl``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,11 +33,19 @@ from labflow import clock
 from labflow.geometry import Pose
 from labflow.kinematics import AxisLimits, MotionModel, trapezoid_position, trapezoid_time
 from labflow_sim.head import ProbeHead
+from labflow_sim.realism import IDEAL, BenchErrors, Contact, Exchange, Mechanics
 from labflow_sim.slide import Slide
 
 AXES = "XYZA"
 _SAMPLES = 32  # contact checks along one block
 _FILM_MAX_MM = 0.065  # thicker than any film: a ceiling for "nothing to touch up here"
+
+
+def _loop_time() -> float:
+    try:
+        return asyncio.get_running_loop().time()
+    except RuntimeError:  # outside a loop (a test placing the head by hand): time stands still
+        return 0.0
 
 
 @dataclass
@@ -115,23 +131,33 @@ class Gantry:
     log: object  # anything with record(kind, t_sim, **data)
     damage_mm: float = 0.5
     bed_z_mm: float = 0.0
+    bench: BenchErrors = IDEAL
     pos: np.ndarray = field(default_factory=lambda: np.zeros(4))
     block: Block | None = None
+    exchange: Exchange = field(default_factory=Exchange)
+    on_contact: Callable[[dict], None] | None = None
 
     def _set_ceiling(self) -> None:
         g = self.slide.glass_mm
         u, v = np.meshgrid(np.linspace(g[0], g[2], 41), np.linspace(g[1], g[3], 41))
         self._ceiling = float(np.max(self.slide.surface.z(u, v))) + _FILM_MAX_MM
 
-    def load(self, slide: Slide) -> None:
-        """Put another slide on the bed; refused while the probe touches anything."""
+    def load(self, slide: Slide, exchange: Exchange | None = None) -> None:
+        """Put another slide on the bed, lying ``exchange`` off where it was imaged; refused
+        while the probe touches anything."""
         if self._touching or self.probe().closed:
             raise RuntimeError("the slide cannot be exchanged with the probe down")
         self.slide = slide
+        self.exchange = exchange or Exchange()
         self._set_ceiling()
         self._memo = None
 
     def __post_init__(self) -> None:
+        self.mechanics = Mechanics(self.bench, self.head.r0_mm)
+        self.contact: Contact | None = None  # the touchdown's contact while the circuit is closed
+        self._contact_rng = np.random.default_rng([self.bench.seed, 0xC0C7])
+        self._touchdown: dict | None = None
+        self._t_open = _loop_time()  # the Z drift runs from here
         self._set_ceiling()
         self._closed = False
         self._touching = False
@@ -160,21 +186,35 @@ class Gantry:
         z = np.asarray(self.slide.surface_z(pts[..., 0], pts[..., 1]), float)
         return np.where(on, z, self.bed_z_mm)
 
+    def true_pose(self, p: np.ndarray) -> Pose:
+        """The contact pose a machine position really makes, on the slide as it was imaged."""
+        return self.exchange.to_slide(self.mechanics.contact(p[0], p[1], p[3]))
+
+    def intended_pose(self, p: np.ndarray) -> Pose:
+        """The contact pose labflow means by a machine position (the nominal arm)."""
+        return self.head.contact(Pose(p[0], p[1], p[3]))
+
+    def tip_z(self, z: float | np.ndarray, t: float | None = None) -> float | np.ndarray:
+        """The tips' true height for a machine Z at loop time ``t`` (default now): the drift."""
+        if not self.bench.z_drift_um_per_h:
+            return z
+        return z + self.mechanics.z_drift_mm((_loop_time() if t is None else t) - self._t_open)
+
     def tips_at(self, positions: np.ndarray) -> np.ndarray:
         """(n, tips, 2) tip positions for machine positions (n, 4)."""
-        return np.stack([self.head.tip_positions(Pose(p[0], p[1], p[3])) for p in positions])
+        return np.stack([self.head.tips_for(self.true_pose(p)) for p in positions])
 
     def probe(self, t: float | None = None) -> ProbeState:
         """The probe's contact state now (or at ``t``)."""
         p = self.position(t)
-        key = tuple(p.tolist())
+        z = float(self.tip_z(p[2], t))
+        key = (*p.tolist(), z, *self.mechanics.lag.tolist())
         if self._memo is not None and self._memo[0] == key:
             return self._memo[1]
-        command = Pose(p[0], p[1], p[3])
-        tips = self.head.tip_positions(command)
+        pose = self.true_pose(p)
+        tips = self.head.tips_for(pose)
         s = self.surface_at(tips)
-        state = ProbeState(self.head.contact(command), tips[0], tips[-1], float(p[2]),
-                           bool(p[2] <= s.min()), float(s.max() - p[2]))
+        state = ProbeState(pose, tips[0], tips[-1], z, bool(z <= s.min()), float(s.max() - z))
         self._memo = (key, state)
         return state
 
@@ -191,6 +231,7 @@ class Gantry:
         """Execute ``block`` in modelled time, logging contact events as they happen."""
         loop = asyncio.get_running_loop()
         block.t0 = loop.time()
+        self.mechanics.moved(block.start, block.end)
         self.block = block
         done = False
         try:
@@ -210,6 +251,8 @@ class Gantry:
         self._closed = state.closed
         if state.closed:
             self._max_over = max(self._max_over, state.overtravel_mm)
+            if self.contact is not None:
+                self.contact.settle(state.overtravel_mm)
         self._touching = state.overtravel_mm > 0
         if not self._touching:
             self._damaged = False
@@ -223,8 +266,9 @@ class Gantry:
         s = np.linspace(0.0, 1.0, _SAMPLES + 1)
         pos = block.start + s[:, None] * (block.end - block.start)
         surf = self.surface_at(self.tips_at(pos))
-        gap = pos[:, 2] - surf.min(1)  # <= 0: every tip down, the circuit closes
-        touch = surf.max(1) - pos[:, 2]  # > 0: some tip touches; how far it is compressed
+        z = self.tip_z(pos[:, 2], block.t0)
+        gap = z - surf.min(1)  # <= 0: every tip down, the circuit closes
+        touch = surf.max(1) - z  # > 0: some tip touches; how far it is compressed
 
         def cross(f: np.ndarray, k: int, level: float = 0.0) -> float:
             f0, f1 = f[k - 1] - level, f[k] - level
@@ -263,13 +307,20 @@ class Gantry:
         if kind == "touchdown":
             self._closed, self._max_over = True, 0.0
             film = self.slide.film_at(pose.x, pose.y)
-            p = self.position()
-            surf = self.surface_at(self.head.tip_positions(Pose(p[0], p[1], p[3])))
+            surf = self.surface_at(self.head.tips_for(pose))
             self.log.record("touchdown", t, **where, surface_min_mm=float(surf.min()),
                             surface_max_mm=float(surf.max()), film=film.id if film else None)
+            self.contact = Contact.draw(self.bench, self._contact_rng)
+            self._touchdown = {"t_sim": t, "intended": self.intended_pose(self.position()),
+                               "actual": pose, "poor_at_touchdown": self.contact.poor}
         elif kind == "lift":
             self._closed = False
             self.log.record("lift", t, **where, max_overtravel_mm=self._max_over)
+            if self.on_contact is not None and self._touchdown is not None:
+                assert self.contact is not None
+                self.on_contact({**self._touchdown, "t_lift": t, "contact": self.contact,
+                                 "overtravel_mm": self._max_over})
+            self.contact, self._touchdown = None, None
             self._max_over = 0.0
         elif kind == "damage":
             self._damaged = True

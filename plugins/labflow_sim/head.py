@@ -38,6 +38,10 @@ class ProbeHead:
 
     def tip_positions(self, command: Pose) -> np.ndarray:
         """(tips, 2) positions of every tip, equally spaced along the contact line."""
-        a, b = self.segment(command)
+        return self.tips_for(self.contact(command))
+
+    def tips_for(self, contact: Pose) -> np.ndarray:
+        """(tips, 2) positions of every tip for a contact pose (the line's midpoint, angle)."""
+        a, b = contact.endpoints(self.probe_mm)
         t = np.linspace(0.0, 1.0, self.tips)[:, None]
         return a + t * (b - a)

@@ -23,6 +23,7 @@ written to ``<truth>/slides/<batch>/``.
 from __future__ import annotations
 
 import asyncio
+import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -41,7 +42,8 @@ from labflow_sim.head import ProbeHead
 from labflow_sim.keithley import KeithleySim
 from labflow_sim.leds import LedBoard
 from labflow_sim.marlin import MarlinSim
-from labflow_sim.truth import TruthLog, dump_truth
+from labflow_sim.realism import Exchange
+from labflow_sim.truth import ContactsFile, TruthLog, contact_line, dump_truth
 from labflow_sim.wire import PtyPort
 
 _CAMERAS: dict[str, Any] = {}  # sim://camera addresses of the labs open in this process
@@ -102,9 +104,17 @@ class SimLab:
                                 self.camera if self.truth_camera else None, self.truth_maps)
         self.truth = TruthLog(truth_dir / "events.jsonl")
         self.slide.log = self.truth
+        self.bench = cfg.resolve_bench(seed)
+        self._exchanges: list[dict] = []
+        self._write_bench(truth_dir)
+        self.contacts = ContactsFile(truth_dir / "contacts.jsonl")
+        self._batch: str | None = None  # the batch on the bed, in a campaign
+        self._touchdowns: dict[str | None, dict[str, int]] = {}  # batch -> film -> count
+        self._contact_rng = np.random.default_rng([seed, 0xC0C8])  # poor contacts' noise
         self.head = ProbeHead(cfg.head.r0_mm, cfg.head.probe_mm)
         self.gantry = Gantry(self.slide, self.head, self.truth,
-                             cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm)
+                             cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm, self.bench,
+                             on_contact=self._contact_truth)
         self.faults = FaultPlan(cfg.faults, self.truth, seed)
 
         marlin_port = self._port("marlin")
@@ -112,7 +122,8 @@ class SimLab:
                                 marlin_port.flush_input)
         self._wire(marlin_port, self.marlin.on_line, self.marlin.halt, self.marlin.boot)
         leds_port = self._port("leds")
-        self.leds = LedBoard(cfg.leds, leds_port.write_line, self.faults, self.truth)
+        self.leds = LedBoard(cfg.leds, leds_port.write_line, self.faults, self.truth,
+                             self.bench.led_loss_pct_per_h)
         self._wire(leds_port, self.leds.on_line, self.leds.unplugged, self.leds.start)
         gauge_port = self._port("profilometer")
         self.gauge = Gauge(cfg.profilometer, self.gantry, gauge_port.write_line, seed)
@@ -181,16 +192,45 @@ class SimLab:
         if slide is None:
             raise ValueError(f"slide '{batch}' was never presented to the camera")
         if slide is not self.slide:
-            self.gantry.load(slide)  # refuses with the probe down, before any time passes
+            exchange = self._exchange(slide)
+            self.gantry.load(slide, exchange)  # refuses with the probe down, before any time
             await clock.get().sleep(self.slide_exchange_s)
+            self._exchanges.append({"batch": batch, "seed": slide.config.seed,
+                                    "dx_mm": exchange.dx, "dy_mm": exchange.dy,
+                                    "rotation_deg": exchange.rotation_deg,
+                                    "center_mm": list(exchange.center)})
+            self._write_bench(self._truth_dir)
             slide.log = self.truth
             self.slide = slide
             self.camera = camera_at(self._camera_address)
         self._loaded.add(batch)
+        self._batch = batch
         del self._presented[batch]  # on the bed now; the one before it can be freed
         assert self._station_free is not None
         self._station_free.set()
         self.truth.record("slide_loaded", clock.get().now(), batch=batch, seed=slide.config.seed)
+
+    # -- the bench's truth --
+
+    def _exchange(self, slide: Any) -> Exchange:
+        """Where the next exchange puts ``slide`` on the bed, against where it was imaged."""
+        dx, dy, rot = self.bench.exchange_pose(len(self._exchanges))
+        g = slide.glass_mm
+        return Exchange(dx, dy, rot, (0.5 * (g[0] + g[2]), 0.5 * (g[1] + g[3])))
+
+    def _write_bench(self, truth_dir: Path) -> None:
+        doc = {"seed": self.bench.seed, "errors": self.bench.summary(),
+               "exchanges": self._exchanges}
+        (truth_dir / "bench.json").write_text(json.dumps(doc, indent=1))
+
+    def _contact_truth(self, touch: dict) -> None:
+        """A lift ended a touchdown: what it really did, to ``contacts.jsonl``."""
+        counts = self._touchdowns.setdefault(self._batch, {})
+        line = contact_line(self.slide, self.head.probe_mm, touch, counts)
+        line["intensity"] = self.leds.intensity(touch["t_lift"])
+        if self._batch is not None:
+            line["slide"] = self._batch
+        self.contacts.append(line)
 
     def _port(self, name: str) -> PtyPort:
         assert self._dir is not None
@@ -237,7 +277,9 @@ class SimLab:
         if not state.closed:
             return 0.0
         g_dark, g_ph = self.slide.conductance_along(state.a, state.b)
-        return float(g_dark + self.leds.illumination(t) * g_ph)
+        g = float(g_dark + self.leds.illumination(t) * g_ph)
+        contact = self.gantry.contact
+        return g if contact is None else contact.reading(g, self._contact_rng)
 
     def events(self, kind: str | None = None) -> list[dict]:
         """The truth log's events so far, optionally of one kind."""

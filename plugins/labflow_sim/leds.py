@@ -19,7 +19,8 @@ and at each replug, which is when a driver that opens at once meets it.
 
 The light on the sample follows the switched state with a first-order lag of ``tau_s``
 (rising and decaying alike); :class:`Illumination` gives its value at any instant, which the
-source meter's photocurrent follows.
+source meter's photocurrent follows. LEDs age while lit: each channel loses
+``loss_pct_per_h`` of its intensity per hour it has been lit (:meth:`LedBoard.intensity`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import contextlib
 import math
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflow import clock
@@ -82,8 +84,13 @@ class Illumination:
 class LedBoard(LineDevice):
     """The board's firmware: switch state, levels, and which LEDs actually light."""
 
-    def __init__(self, config: LedConfig, write: Any, plan: FaultPlan, log: Any) -> None:
+    def __init__(self, config: LedConfig, write: Any, plan: FaultPlan, log: Any,
+                 loss_pct_per_h: float = 0.0) -> None:
         super().__init__(write)
+        self.loss_pct_per_h = loss_pct_per_h
+        self._lit_s = [0.0] * config.channels  # hours of life used, in seconds lit
+        self._lit_since: list[float | None] = [None] * config.channels
+        self._last_lit = list(range(config.channels))
         self.config = config
         self.plan = plan
         self.log = log
@@ -136,7 +143,22 @@ class LedBoard(LineDevice):
         self._update()
 
     def illumination(self, t: float) -> float:
-        return self.light.at(t)
+        light = self.light.at(t)
+        return light * self.intensity(t) if self.loss_pct_per_h else light
+
+    def lit_s(self, ch: int, t: float) -> float:
+        """Seconds channel ``ch`` (0-based) has been lit by loop time ``t``."""
+        since = self._lit_since[ch]
+        return self._lit_s[ch] + (max(0.0, t - since) if since is not None else 0.0)
+
+    def intensity(self, t: float) -> float:
+        """The LEDs' intensity relative to new at loop time ``t``: the mean of the channels
+        lit now (or last lit; all before any was), weighted as they light the sample."""
+        chans = [ch for ch in range(self.config.channels) if self.lit[ch]] or self._last_lit
+        w = [self.weights[ch] for ch in chans]
+        left = [max(0.0, 1.0 - self.loss_pct_per_h / 100 * self.lit_s(ch, t) / 3600)
+                for ch in chans]
+        return float(np.average(left, weights=w)) if sum(w) > 0 else 1.0
 
     async def handle(self, text: str) -> None:
         self.write(self._answer(text))
@@ -192,8 +214,19 @@ class LedBoard(LineDevice):
             return  # the relay clicks; the LED stays dark
         self.lit[ch] = True
 
+    def _age(self, t: float) -> None:
+        """Bring each channel's lit time up to ``t`` and start or stop its count."""
+        if any(self.lit):
+            self._last_lit = [ch for ch, lit in enumerate(self.lit) if lit]
+        for ch, lit in enumerate(self.lit):
+            since = self._lit_since[ch]
+            if since is not None:
+                self._lit_s[ch] += max(0.0, t - since)
+            self._lit_since[ch] = t if lit else None
+
     def _update(self) -> None:
         """Aim the light at the lit channels' total, and log what changed."""
+        self._age(asyncio.get_running_loop().time())
         target = sum(w * lv / 255.0 for w, lv, lit in zip(
             self.weights, self.level, self.lit, strict=True) if lit)
         if target != self.light.target:

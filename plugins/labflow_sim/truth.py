@@ -8,7 +8,10 @@ A truth directory holds:
   raster frame (``origin_mm`` of cell (0, 0)'s centre, ``mm_per_px``);
 * ``camera.json`` and ``labels.png`` (16-bit film labels in the camera's frame), when a camera
   is given;
-* ``events.jsonl``: what happened to the slide (damage, injected faults), one JSON per line.
+* ``events.jsonl``: what happened to the slide (damage, injected faults), one JSON per line;
+* ``bench.json`` (written by the lab): the bench's errors as drawn, and each slide exchange;
+* ``contacts.jsonl`` (written by the lab): one line per touchdown, what it really did
+  (:func:`contact_line`).
 """
 
 from __future__ import annotations
@@ -88,6 +91,63 @@ def load_slide(truth_dir: str | Path) -> Slide:
     if label_checksum(slide) != doc.get("label_checksum"):
         raise ValueError(f"{path}: this version of the simulator draws a different slide")
     return slide
+
+
+def _centroid(vertices: np.ndarray) -> np.ndarray:
+    """The area centroid of a simple polygon."""
+    x, y = vertices[:, 0], vertices[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = 0.5 * float(np.sum(cross))
+    return np.array([np.sum((x + x1) * cross), np.sum((y + y1) * cross)]) / (6.0 * area)
+
+
+def contact_line(slide: Slide, probe_mm: float, touch: dict,
+                 counts: dict[str, int]) -> dict[str, Any]:
+    """One touchdown's truth (``contacts.jsonl``), from the gantry's record of it.
+
+    ``actual`` is on the slide as it was imaged; ``film`` is the film under its midpoint, or
+    the nearest one when it missed every film; ``pose`` counts the touchdowns on that film
+    (``counts``, film id -> touchdowns so far, is updated). ``poor`` is the contact as it
+    was when the probe lifted (pressing further may have fixed it).
+    """
+    actual, intended, contact = touch["actual"], touch["intended"], touch["contact"]
+    mid = np.array([actual.x, actual.y])
+    film = slide.film_at(actual.x, actual.y)
+    if film is None:
+        film = min(slide.films, key=lambda f: float(np.linalg.norm(f.center - mid)))
+    counts[film.id] = counts.get(film.id, -1) + 1
+    a, b = actual.endpoints(probe_mm)
+    return {
+        "t_sim": touch["t_sim"],
+        "film": film.id,
+        "pose": counts[film.id],
+        "intended": intended.as_list(),
+        "actual": actual.as_list(),
+        "film_offset_true": (mid - _centroid(film.outline.vertices)).tolist(),
+        "edge_margin_mm": film.region.clearance(a, b),
+        "overtravel_mm": touch["overtravel_mm"],
+        "contact_ohm": contact.ohm,
+        "poor": contact.poor,
+        "poor_at_touchdown": touch["poor_at_touchdown"],
+    }
+
+
+class ContactsFile:
+    """``contacts.jsonl``: appended one line at a time, read back whole."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.unlink(missing_ok=True)
+
+    def append(self, line: dict[str, Any]) -> None:
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(line) + "\n")
+
+    def lines(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        return [json.loads(t) for t in self.path.read_text().splitlines() if t.strip()]
 
 
 class TruthLog:

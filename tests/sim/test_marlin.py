@@ -310,7 +310,7 @@ def test_touchdown_happens_at_the_local_surface_height(run_lab, gcode):
         host.close()
         return found, lab.events("touchdown"), lab.events("lift"), lab.events("damage")
 
-    found, touchdowns, lifts, damage = run_lab(body)
+    found, touchdowns, lifts, damage = run_lab(body, bench="ideal")  # exact placement
     assert len(touchdowns) == len(lifts) == 2 and not damage
     for (surfaces, closed), event, lift in zip(found, touchdowns, lifts, strict=True):
         assert closed
@@ -339,7 +339,7 @@ def test_overtravel_past_half_a_millimetre_damages_the_film(run_lab, gcode):
         host.close()
         return film.id, before, after, lab.events("damage"), lab.events("lift")
 
-    film_id, before, after, damage, lifts = run_lab(body)
+    film_id, before, after, damage, lifts = run_lab(body, bench="ideal")  # exact placement
     assert len(damage) == 1 and damage[0]["film"] == film_id
     assert damage[0]["overtravel_mm"] == pytest.approx(0.7, abs=1e-4)
     assert lifts[0]["max_overtravel_mm"] == pytest.approx(0.7, abs=1e-4)

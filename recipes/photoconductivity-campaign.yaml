@@ -17,7 +17,7 @@ clock:
 devices:
   lab:
     plugin: sim-lab
-    params: {seed: 0, truth_maps: false, slide_exchange_s: 30}
+    params: {seed: 0, truth_maps: false, slide_exchange_s: 30, bench: realistic}
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}

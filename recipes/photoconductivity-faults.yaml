@@ -16,6 +16,7 @@ devices:
     params:
       seed: 0
       truth_maps: false
+      bench: realistic
       faults:
         seed: 13
         rates:

@@ -13,7 +13,7 @@ clock:
 devices:
   lab:
     plugin: sim-lab
-    params: {seed: 0, truth_maps: false}
+    params: {seed: 0, truth_maps: false, bench: realistic}
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}

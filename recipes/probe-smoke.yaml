@@ -12,7 +12,7 @@ clock:
 devices:
   lab:
     plugin: sim-lab
-    params: {seed: 0, truth_maps: false}
+    params: {seed: 0, truth_maps: false, bench: realistic}
   motion:
     plugin: marlin
     params: {port: "${lab.marlin}", surface_z_mm: 1.0}

@@ -136,7 +136,7 @@ class BenchErrors:
         return (float(rng.uniform(-s, s)), float(rng.uniform(-s, s)), float(rng.uniform(-r, r)))
 
 
-IDEAL = BenchConfig(preset="ideal").draw(0)
+IDEAL = BenchConfig.model_validate({"preset": "ideal"}).draw(0)
 
 
 @dataclass(frozen=True)

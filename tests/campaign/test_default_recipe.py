@@ -16,8 +16,11 @@ from labflow_sim.truth import load_slide
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, small_slide_recipe, run_labflow):
     tmp = tmp_path_factory.mktemp("campaign")
-    proc = run_labflow("run", small_slide_recipe("photoconductivity.yaml", tmp), "--out",
-                       tmp / "run")
+    # An exact bench: these tests check G_ph and validity against the truth along the
+    # intended line (the realistic bench's errors are measured by `labflow bench placement`).
+    recipe = small_slide_recipe("photoconductivity.yaml", tmp,
+                                {"bench: realistic": "bench: ideal"})
+    proc = run_labflow("run", recipe, "--out", tmp / "run")
     assert proc.returncode == 0, proc.stderr
     (tmp / "stdout.txt").write_text(proc.stdout)
     return tmp

@@ -16,7 +16,9 @@ from labflow_sim.truth import load_slide
 def campaign(tmp_path_factory, small_slide_recipe, run_labflow):
     tmp = tmp_path_factory.mktemp("exchange")
     two_slides = small_slide_recipe("photoconductivity-campaign.yaml", tmp,
-                                    {"params: {count: 29}": "params: {count: 2}"})
+                                    {"params: {count: 29}": "params: {count: 2}",
+                                     # exact placement: G_ph against the intended line
+                                     "bench: realistic": "bench: ideal"})
     proc = run_labflow("run", two_slides, "--out", tmp / "run")
     assert proc.returncode == 0, proc.stderr
     store = Store(tmp / "run")

@@ -185,7 +185,9 @@ def test_compliance_is_flagged_never_a_g_ph(tmp_path):
 
 
 def test_profilometry_recipe_against_the_thickness_map(tmp_path):
-    outcome, engine = run(load("profilometry.yaml", tmp_path), tmp_path / "run")
+    # Exact placement: the scans are checked against the truth along the intended line.
+    outcome, engine = run(load("profilometry.yaml", tmp_path,
+                               **{"devices.lab.params.bench": "ideal"}), tmp_path / "run")
     assert outcome.state.value == "finished", outcome.error
     assert (outcome.summary["valid"], outcome.summary["skipped"]) == (3, 1)
     slide = engine.devices["lab"].unwrapped.slide

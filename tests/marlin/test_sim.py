@@ -219,7 +219,7 @@ def test_pivot_transfer_lands_contacts_where_intended():
             assert landed.theta_deg == pytest.approx(pose.theta_deg)
             assert (await marlin.position()).x == pytest.approx(pose.x)
 
-    with_lab(main, {"seed": 3}, surface_z_mm=1.0)
+    with_lab(main, {"seed": 3, "bench": "ideal"}, surface_z_mm=1.0)  # exact placement
 
 
 def test_emergency_stop_halts_the_gantry_mid_move():

@@ -285,3 +285,24 @@ def test_the_fixtures_marks_are_detected_with_the_configured_noise(camera):
     assert np.array_equal(exact.robot_mm, noisy.robot_mm)
     rms = float(np.sqrt(np.mean((noisy.image_px - exact.image_px) ** 2)))
     assert rms == pytest.approx(0.3, rel=0.1)
+
+
+@pytest.mark.parametrize(("bench", "says"), [
+    ("{arm_length_error_mm: 0.5}",
+     "devices.lab.params.bench.arm_length_error_mm: Input should be less than or equal to 0.4"),
+    ("{preset: ideal, backlash_mm: 0.05}", "unknown key 'backlash_mm'"),
+    ("perfect", "devices.lab.params.bench.preset: Input should be 'realistic' or 'ideal'"),
+])
+def test_labflow_check_refuses_a_bad_override_in_one_line(tmp_path, capsys, bench, says):
+    from labflow.cli import main
+
+    root = Path(__file__).resolve().parents[2]
+    text = (root / "recipes" / "photoconductivity.yaml").read_text()
+    assert "bench: realistic" in text
+    text = text.replace("bench: realistic", f"bench: {bench}")
+    path = tmp_path / "recipe.yaml"
+    path.write_text(text)
+    assert main(["check", str(path)]) != 0
+    err = capsys.readouterr().err.strip()
+    line = next(i for i, t in enumerate(text.splitlines(), 1) if "bench:" in t)
+    assert len(err.splitlines()) == 1 and f"recipe.yaml:{line}: " in err and says in err

@@ -14,6 +14,9 @@ Part 2, the devices: ``wire`` (ptys with line faults), ``faults`` (the faults se
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from labflow import hookimpl
 
 
@@ -22,6 +25,15 @@ def labflow_register_devices() -> dict:
     from labflow_sim.lab import SimCameraDevice, make_lab
 
     return {"sim-lab": make_lab, "sim-camera": SimCameraDevice}
+
+
+@hookimpl
+def labflow_run_started(run: Any) -> None:
+    """A run's simulated labs keep their truth in its directory too, as ``sim-truth/``."""
+    from labflow_sim.lab import open_labs
+
+    for lab in open_labs():
+        lab.keep_truth_in(Path(run.run_dir) / "sim-truth")
 
 
 @hookimpl

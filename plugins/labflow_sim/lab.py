@@ -47,6 +47,12 @@ from labflow_sim.truth import ContactsFile, TruthLog, contact_line, dump_truth
 from labflow_sim.wire import PtyPort
 
 _CAMERAS: dict[str, Any] = {}  # sim://camera addresses of the labs open in this process
+_OPEN: list[SimLab] = []  # the labs open in this process
+
+
+def open_labs() -> list[SimLab]:
+    """The simulated labs open in this process."""
+    return list(_OPEN)
 
 
 def camera_at(address: str) -> Any:
@@ -84,6 +90,7 @@ class SimLab:
         self.addresses: dict[str, str] = {}
         self.ports: dict[str, PtyPort] = {}
         self._dir: Path | None = None
+        self._keep_in: Path | None = None
         self._open = False
 
     # -- life cycle --
@@ -149,6 +156,7 @@ class SimLab:
             "truth": str(truth_dir),
         }
         self._open = True
+        _OPEN.append(self)
         self._truth_dir = truth_dir
         self._camera_address = camera
         self._opened_slide: Any = self.slide  # presented as the first batch
@@ -232,6 +240,10 @@ class SimLab:
             line["slide"] = self._batch
         self.contacts.append(line)
 
+    def keep_truth_in(self, directory: Path) -> None:
+        """Copy the truth to ``directory`` as well when the lab closes (a run's sim-truth)."""
+        self._keep_in = directory
+
     def _port(self, name: str) -> PtyPort:
         assert self._dir is not None
         port = PtyPort(name, self._dir / name, self.faults, on_line=lambda raw: None,
@@ -255,8 +267,13 @@ class SimLab:
             port.close()
         await self.keithley.stop()
         _CAMERAS.pop(self.addresses.get("camera", ""), None)
+        if self in _OPEN:
+            _OPEN.remove(self)
         self.truth.record("lab_close", clock.get().now())
         await asyncio.sleep(0)  # let the cancelled tasks finish
+        if self._keep_in is not None:
+            await asyncio.to_thread(shutil.copytree, self._truth_dir, self._keep_in,
+                                    dirs_exist_ok=True)
         if self._dir is not None:  # the links, and the truth unless it was kept elsewhere
             if self.truth_dir is None:
                 self.truth.keep_in_memory()  # its file goes with the directory

@@ -101,3 +101,16 @@ def test_the_non_uniformity_flag_finds_the_defects_contacts_cross(run, analysis,
     assert rates["false_alarm_rate"] <= 0.15
     # The per-film maps and the trend came from the run itself, as it went.
     assert len(result["films"]) == 8 and result["trend"]["spearman"] >= 0.9
+
+
+def test_the_run_keeps_the_bench_truth_and_an_ideal_bench_lands_as_intended(run_dir):
+    truth = run_dir / "run" / "sim-truth"
+    bench = json.loads((truth / "bench.json").read_text())
+    assert set(bench["errors"].values()) == {0.0} and bench["exchanges"] == []
+    lines = [json.loads(t) for t in (truth / "contacts.jsonl").read_text().splitlines()]
+    events = [json.loads(t) for t in (truth / "events.jsonl").read_text().splitlines()]
+    assert len(lines) == sum(e["kind"] == "touchdown" for e in events) >= 12
+    for line in lines:
+        assert line["actual"] == pytest.approx(line["intended"], abs=1e-9)
+        assert line["poor"] is False and line["contact_ohm"] == 0.0 and line["intensity"] == 1.0
+        assert line["overtravel_mm"] > 0

@@ -60,6 +60,18 @@ def test_the_next_slide_is_imaged_during_measurement_and_loaded_after_it(campaig
     assert not any(d <= swap <= u for d, u in zip(downs, ups, strict=True))
 
 
+def test_each_touchdown_truth_names_its_slide(campaign):
+    rows, events, truth = campaign
+    lines = [json.loads(t) for t in (truth / "contacts.jsonl").read_text().splitlines()]
+    assert len(lines) == sum(e["kind"] == "touchdown" for e in events)
+    for batch in ("0", "1"):
+        mine = [line for line in lines if line["slide"] == batch]
+        assert [m["film"] for m in mine] == [r["film"] for r in rows if r["batch"] == batch]
+    # The second slide was moved onto the bed: one exchange, at zero on an exact bench.
+    (exchange,) = json.loads((truth / "bench.json").read_text())["exchanges"]
+    assert exchange["batch"] == "1" and exchange["dx_mm"] == exchange["rotation_deg"] == 0.0
+
+
 def test_a_slide_cannot_be_exchanged_with_the_probe_down():
     from labflow_sim.gantry import Gantry
     from labflow_sim.head import ProbeHead

@@ -37,6 +37,15 @@ def labflow_run_started(run: Any) -> None:
 
 
 @hookimpl
+def labflow_measurement_stored(run: Any, measurement: Any) -> None:
+    """Name the touchdowns' truth by the measurement made there (``contacts.jsonl``)."""
+    from labflow_sim.lab import open_labs
+
+    for lab in open_labs():
+        lab.measured(measurement.film, measurement.pose_index, measurement.pose)
+
+
+@hookimpl
 def labflow_register_commands() -> dict:
     from labflow_sim.cli import SimCommand
 

@@ -26,6 +26,7 @@ import asyncio
 import json
 import shutil
 import tempfile
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,12 @@ _OPEN: list[SimLab] = []  # the labs open in this process
 def open_labs() -> list[SimLab]:
     """The simulated labs open in this process."""
     return list(_OPEN)
+
+
+def _same_pose(intended: Any, pose: Any) -> bool:
+    """Whether a touchdown's intended contact is a measurement's pose (to G-code precision)."""
+    return (abs(intended.x - pose.x) < 1e-3 and abs(intended.y - pose.y) < 1e-3
+            and abs(intended.theta_deg - pose.theta_deg) < 1e-3)
 
 
 def camera_at(address: str) -> Any:
@@ -116,7 +123,7 @@ class SimLab:
         self._write_bench(truth_dir)
         self.contacts = ContactsFile(truth_dir / "contacts.jsonl")
         self._batch: str | None = None  # the batch on the bed, in a campaign
-        self._touchdowns: dict[str | None, dict[str, int]] = {}  # batch -> film -> count
+        self._pending: list[dict] = []  # touchdowns lifted, waiting for their measurement
         self._contact_rng = np.random.default_rng([seed, 0xC0C8])  # poor contacts' noise
         self.head = ProbeHead(cfg.head.r0_mm, cfg.head.probe_mm)
         self.gantry = Gantry(self.slide, self.head, self.truth,
@@ -232,13 +239,29 @@ class SimLab:
         (truth_dir / "bench.json").write_text(json.dumps(doc, indent=1))
 
     def _contact_truth(self, touch: dict) -> None:
-        """A lift ended a touchdown: what it really did, to ``contacts.jsonl``."""
-        counts = self._touchdowns.setdefault(self._batch, {})
-        line = contact_line(self.slide, self.head.probe_mm, touch, counts)
-        line["intensity"] = self.leds.intensity(touch["t_lift"])
-        if self._batch is not None:
-            line["slide"] = self._batch
-        self.contacts.append(line)
+        """A lift ended a touchdown: keep what it really did until its measurement names it."""
+        self._pending.append({**touch, "slide": self.slide, "batch": self._batch,
+                              "intensity": self.leds.intensity(asyncio.get_running_loop().time())})
+
+    def measured(self, film: str, pose_index: int, pose: Any) -> None:
+        """The run stored a measurement of ``film``'s pose ``pose_index`` at contact ``pose``:
+        its touchdowns (those intended there) go to ``contacts.jsonl`` named by it, with any
+        touchdown before them that no measurement claimed."""
+        mine = [k for k, t in enumerate(self._pending) if _same_pose(t["intended"], pose)]
+        if mine:
+            self._flush(mine[-1] + 1, film, pose_index, set(mine))
+
+    def _flush(self, upto: int, film: str | None = None, pose: int | None = None,
+               claimed: Collection[int] = ()) -> None:
+        for k, touch in enumerate(self._pending[:upto]):
+            named = k in claimed
+            line = contact_line(touch["slide"], self.head.probe_mm, touch,
+                                film if named else None, pose if named else None)
+            line["intensity"] = touch["intensity"]
+            if touch["batch"] is not None:
+                line["slide"] = touch["batch"]
+            self.contacts.append(line)
+        del self._pending[:upto]
 
     def keep_truth_in(self, directory: Path) -> None:
         """Copy the truth to ``directory`` as well when the lab closes (a run's sim-truth)."""
@@ -269,6 +292,7 @@ class SimLab:
         _CAMERAS.pop(self.addresses.get("camera", ""), None)
         if self in _OPEN:
             _OPEN.remove(self)
+        self._flush(len(self._pending))  # touchdowns no measurement claimed
         self.truth.record("lab_close", clock.get().now())
         await asyncio.sleep(0)  # let the cancelled tasks finish
         if self._keep_in is not None:

@@ -25,7 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflow.geometry import Pose
 
-# name: (low, high, realistic default or None to draw uniformly in [low, high], unit, meaning)
+# name (unit in it): (low, high, the realistic value or None to draw it uniformly in
+# [low, high], meaning). The override bounds are BenchConfig's (backlash may be 0 there).
 TABLE: dict[str, tuple[float, float, float | None, str]] = {
     "x_scale_pct": (-0.3, 0.3, None, "X steps/mm scale error"),
     "y_scale_pct": (-0.3, 0.3, None, "Y steps/mm scale error"),

@@ -102,26 +102,27 @@ def _centroid(vertices: np.ndarray) -> np.ndarray:
     return np.array([np.sum((x + x1) * cross), np.sum((y + y1) * cross)]) / (6.0 * area)
 
 
-def contact_line(slide: Slide, probe_mm: float, touch: dict,
-                 counts: dict[str, int]) -> dict[str, Any]:
+def contact_line(slide: Slide, probe_mm: float, touch: dict, film_id: str | None = None,
+                 pose: int | None = None) -> dict[str, Any]:
     """One touchdown's truth (``contacts.jsonl``), from the gantry's record of it.
 
-    ``actual`` is on the slide as it was imaged; ``film`` is the film under its midpoint, or
-    the nearest one when it missed every film; ``pose`` counts the touchdowns on that film
-    (``counts``, film id -> touchdowns so far, is updated). ``poor`` is the contact as it
-    was when the probe lifted (pressing further may have fixed it).
+    ``film``, ``pose``: the film and pose labflow measured there, when known (the run's
+    measurement); else the film under the intended midpoint (then under the actual one, then
+    the nearest) and no pose. ``actual`` is on the slide as it was imaged. ``poor`` is the
+    contact as it was when the probe lifted (pressing further may have fixed it).
     """
     actual, intended, contact = touch["actual"], touch["intended"], touch["contact"]
     mid = np.array([actual.x, actual.y])
-    film = slide.film_at(actual.x, actual.y)
+    by_id = {f.id: f for f in slide.films}
+    film = by_id.get(film_id) if film_id else None
+    film = film or slide.film_at(intended.x, intended.y) or slide.film_at(actual.x, actual.y)
     if film is None:
         film = min(slide.films, key=lambda f: float(np.linalg.norm(f.center - mid)))
-    counts[film.id] = counts.get(film.id, -1) + 1
     a, b = actual.endpoints(probe_mm)
     return {
         "t_sim": touch["t_sim"],
         "film": film.id,
-        "pose": counts[film.id],
+        "pose": pose,
         "intended": intended.as_list(),
         "actual": actual.as_list(),
         "film_offset_true": (mid - _centroid(film.outline.vertices)).tolist(),

@@ -236,14 +236,14 @@ def test_a_touchdown_is_recorded_with_what_it_really_did(tmp_path):
             g_dark, _ = lab.slide.conductance_along(pressed.a, pressed.b)
             read = lab.conductance(asyncio.get_running_loop().time())
             await _move_to(lab, above)
-            return (film, (cx, cy), pressed, float(g_dark), read, lab.contacts.lines(),
-                    top - floor)
+            return film, (cx, cy), pressed, float(g_dark), read, top - floor
 
-    film, (cx, cy), pressed, g_dark, read, lines, tilt = SimClock(1e5).run(main)
-    (line,) = lines
+    film, (cx, cy), pressed, g_dark, read, tilt = SimClock(1e5).run(main)
+    # No run stored a measurement here: the line is written as the lab closes, unnamed.
+    (line,) = [json.loads(t) for t in (tmp_path / "contacts.jsonl").read_text().splitlines()]
     t = math.radians(40.0)
     actual = [cx + 0.4 * math.sin(t), cy - 0.4 * math.cos(t), 40.0]
-    assert line["film"] == film.id and line["pose"] == 0 and "slide" not in line
+    assert line["film"] == film.id and line["pose"] is None and "slide" not in line
     assert line["intended"] == pytest.approx([cx, cy, 40.0], abs=1e-9)
     assert line["actual"] == pytest.approx(actual, abs=1e-9)
     assert line["actual"] == pytest.approx(pressed.pose.as_list(), abs=1e-12)

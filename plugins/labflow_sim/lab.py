@@ -10,9 +10,11 @@ A recipe declares it first and points real drivers at its addresses::
 It is also a slide handler (the ``SlideHandler`` protocol) for campaigns: ``present(batch)``
 puts a fresh slide (the next seed) under the camera at the imaging station, which holds one
 slide; ``load(batch)`` moves the presented slide onto the probe bed, taking
-``slide_exchange_s`` of modelled time. The slide the lab opens with is on the bed and under
-the camera already, so a one-slide recipe never calls either; each presented slide's truth is
-written to ``<truth>/slides/<batch>/``.
+``slide_exchange_s`` of modelled time, where it lies off its imaged pose by the bench's
+exchange error. The slide the lab opens with is on the bed and under the camera already, so a
+one-slide recipe never calls either (it is imaged where it is probed); a campaign's load of it
+takes no time but is an exchange all the same. Each presented slide's truth is written to
+``<truth>/slides/<batch>/``.
 
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
 ``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only) and ``truth``
@@ -206,15 +208,17 @@ class SimLab:
         slide = self._presented.get(batch)
         if slide is None:
             raise ValueError(f"slide '{batch}' was never presented to the camera")
+        # Every loaded slide lies on the bed as its exchange put it; the slide the lab opened
+        # with is on the bed already, so its load takes no modelled time (as before).
+        exchange = self._exchange(slide)
+        self.gantry.load(slide, exchange)  # refuses with the probe down, before any time
+        self._exchanges.append({"batch": batch, "seed": slide.config.seed,
+                                "dx_mm": exchange.dx, "dy_mm": exchange.dy,
+                                "rotation_deg": exchange.rotation_deg,
+                                "center_mm": list(exchange.center)})
+        self._write_bench(self._truth_dir)
         if slide is not self.slide:
-            exchange = self._exchange(slide)
-            self.gantry.load(slide, exchange)  # refuses with the probe down, before any time
             await clock.get().sleep(self.slide_exchange_s)
-            self._exchanges.append({"batch": batch, "seed": slide.config.seed,
-                                    "dx_mm": exchange.dx, "dy_mm": exchange.dy,
-                                    "rotation_deg": exchange.rotation_deg,
-                                    "center_mm": list(exchange.center)})
-            self._write_bench(self._truth_dir)
             slide.log = self.truth
             self.slide = slide
             self.camera = camera_at(self._camera_address)

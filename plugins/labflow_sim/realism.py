@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from labflow.geometry import Pose
 
 # name (unit in it): (low, high, the realistic value or None to draw it uniformly in
-# [low, high], meaning). The override bounds are BenchConfig's (backlash may be 0 there).
+# [low, high], meaning). [low, high] also bounds an override (a backlash's from 0).
 TABLE: dict[str, tuple[float, float, float | None, str]] = {
     "x_scale_pct": (-0.3, 0.3, None, "X steps/mm scale error"),
     "y_scale_pct": (-0.3, 0.3, None, "Y steps/mm scale error"),
@@ -54,27 +54,34 @@ POOR_FIX_P = 0.8  # ... fixes this share of poor contacts; re-seating draws a ne
 FOUR_POINT_SERIES = 0.01  # share of the contact resistance a four-point reading sees
 
 
+def _override(name: str) -> Any:
+    """An override's field: bounded by the table's range (a backlash may be overridden to 0)."""
+    lo, hi, _, meaning = TABLE[name]
+    return Field(None, ge=0.0 if name.startswith("backlash") else lo, le=hi,
+                 description=meaning)
+
+
 class BenchConfig(BaseModel):
     """The ``bench`` section: a preset and per-error overrides (None: the preset's value)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     preset: Literal["realistic", "ideal"] = "realistic"
-    x_scale_pct: float | None = Field(None, ge=-0.3, le=0.3)
-    y_scale_pct: float | None = Field(None, ge=-0.3, le=0.3)
-    xy_nonorthogonality_deg: float | None = Field(None, ge=-0.15, le=0.15)
-    backlash_x_mm: float | None = Field(None, ge=0.0, le=0.08)
-    backlash_y_mm: float | None = Field(None, ge=0.0, le=0.08)
-    arm_length_error_mm: float | None = Field(None, ge=-0.4, le=0.4)
-    yaw_zero_offset_deg: float | None = Field(None, ge=-1.0, le=1.0)
-    contact_line_offset_mm: float | None = Field(None, ge=-0.2, le=0.2)
-    z_drift_um_per_h: float | None = Field(None, ge=-40.0, le=40.0)
-    exchange_shift_mm: float | None = Field(None, ge=0.0, le=0.4)
-    exchange_rotation_deg: float | None = Field(None, ge=0.0, le=1.0)
-    mark_noise_px: float | None = Field(None, ge=0.0, le=2.0)
-    contact_median_ohm: float | None = Field(None, ge=0.0, le=1e6)
-    poor_contact_rate: float | None = Field(None, ge=0.0, le=0.5)
-    led_loss_pct_per_h: float | None = Field(None, ge=0.0, le=10.0)
+    x_scale_pct: float | None = _override("x_scale_pct")
+    y_scale_pct: float | None = _override("y_scale_pct")
+    xy_nonorthogonality_deg: float | None = _override("xy_nonorthogonality_deg")
+    backlash_x_mm: float | None = _override("backlash_x_mm")
+    backlash_y_mm: float | None = _override("backlash_y_mm")
+    arm_length_error_mm: float | None = _override("arm_length_error_mm")
+    yaw_zero_offset_deg: float | None = _override("yaw_zero_offset_deg")
+    contact_line_offset_mm: float | None = _override("contact_line_offset_mm")
+    z_drift_um_per_h: float | None = _override("z_drift_um_per_h")
+    exchange_shift_mm: float | None = _override("exchange_shift_mm")
+    exchange_rotation_deg: float | None = _override("exchange_rotation_deg")
+    mark_noise_px: float | None = _override("mark_noise_px")
+    contact_median_ohm: float | None = _override("contact_median_ohm")
+    poor_contact_rate: float | None = _override("poor_contact_rate")
+    led_loss_pct_per_h: float | None = _override("led_loss_pct_per_h")
 
     @model_validator(mode="before")
     @classmethod

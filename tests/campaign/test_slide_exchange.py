@@ -67,9 +67,10 @@ def test_each_touchdown_truth_names_its_slide(campaign):
     for batch in ("0", "1"):
         mine = [line for line in lines if line["slide"] == batch]
         assert [m["film"] for m in mine] == [r["film"] for r in rows if r["batch"] == batch]
-    # The second slide was moved onto the bed: one exchange, at zero on an exact bench.
-    (exchange,) = json.loads((truth / "bench.json").read_text())["exchanges"]
-    assert exchange["batch"] == "1" and exchange["dx_mm"] == exchange["rotation_deg"] == 0.0
+    # Each slide was loaded onto the bed: an exchange each, at zero on an exact bench.
+    exchanges = json.loads((truth / "bench.json").read_text())["exchanges"]
+    assert [e["batch"] for e in exchanges] == ["0", "1"]
+    assert all(e["dx_mm"] == e["dy_mm"] == e["rotation_deg"] == 0.0 for e in exchanges)
 
 
 def test_a_slide_cannot_be_exchanged_with_the_probe_down():

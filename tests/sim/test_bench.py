@@ -150,9 +150,10 @@ def test_an_exchange_moves_the_slide_by_the_recorded_pose(run_lab, tmp_path):
     centre, (at_imaged, at_bed) = _campaign(
         run_lab, tmp_path, **only(exchange_shift_mm=0.4, exchange_rotation_deg=1.0))
     doc = json.loads((tmp_path / "bench.json").read_text())
-    # The first slide was on the bed when the lab opened: one exchange, the second slide's.
-    (ex,) = doc["exchanges"]
-    assert ex["batch"] == "s1" and ex["seed"] == 1
+    # Each loaded slide was exchanged, the one the lab opened with too, each by its own pose.
+    first, ex = doc["exchanges"]
+    assert (first["batch"], first["seed"], ex["batch"], ex["seed"]) == ("s0", 0, "s1", 1)
+    assert first["dx_mm"] != ex["dx_mm"]
     assert 0 < max(abs(ex["dx_mm"]), abs(ex["dy_mm"])) <= 0.4
     assert 0 < abs(ex["rotation_deg"]) <= 1
     # Commanded at the film's imaged centre, the contact lands off it on the slide: by the

@@ -14,6 +14,9 @@ Part 2, the devices: ``wire`` (ptys with line faults), ``faults`` (the faults se
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from labflow import hookimpl
 
 
@@ -22,6 +25,24 @@ def labflow_register_devices() -> dict:
     from labflow_sim.lab import SimCameraDevice, make_lab
 
     return {"sim-lab": make_lab, "sim-camera": SimCameraDevice}
+
+
+@hookimpl
+def labflow_run_started(run: Any) -> None:
+    """A run's simulated labs keep their truth in its directory too, as ``sim-truth/``."""
+    from labflow_sim.lab import open_labs
+
+    for lab in open_labs():
+        lab.keep_truth_in(Path(run.run_dir) / "sim-truth")
+
+
+@hookimpl
+def labflow_measurement_stored(run: Any, measurement: Any) -> None:
+    """Name the touchdowns' truth by the measurement made there (``contacts.jsonl``)."""
+    from labflow_sim.lab import open_labs
+
+    for lab in open_labs():
+        lab.measured(measurement.film, measurement.pose_index, measurement.pose)
 
 
 @hookimpl

@@ -10,9 +10,11 @@ A recipe declares it first and points real drivers at its addresses::
 It is also a slide handler (the ``SlideHandler`` protocol) for campaigns: ``present(batch)``
 puts a fresh slide (the next seed) under the camera at the imaging station, which holds one
 slide; ``load(batch)`` moves the presented slide onto the probe bed, taking
-``slide_exchange_s`` of modelled time. The slide the lab opens with is on the bed and under
-the camera already, so a one-slide recipe never calls either; each presented slide's truth is
-written to ``<truth>/slides/<batch>/``.
+``slide_exchange_s`` of modelled time, where it lies off its imaged pose by the bench's
+exchange error. The slide the lab opens with is on the bed and under the camera already, so a
+one-slide recipe never calls either (it is imaged where it is probed); a campaign's load of it
+takes no time but is an exchange all the same. Each presented slide's truth is written to
+``<truth>/slides/<batch>/``.
 
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
 ``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only) and ``truth``
@@ -23,8 +25,10 @@ written to ``<truth>/slides/<batch>/``.
 from __future__ import annotations
 
 import asyncio
+import json
 import shutil
 import tempfile
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -42,10 +46,23 @@ from labflow_sim.head import ProbeHead
 from labflow_sim.keithley import KeithleySim
 from labflow_sim.leds import LedBoard
 from labflow_sim.marlin import MarlinSim
-from labflow_sim.truth import TruthLog, dump_truth
+from labflow_sim.realism import Exchange
+from labflow_sim.truth import ContactsFile, TruthLog, contact_line, dump_truth
 from labflow_sim.wire import PtyPort
 
 _CAMERAS: dict[str, Any] = {}  # sim://camera addresses of the labs open in this process
+_OPEN: list[SimLab] = []  # the labs open in this process
+
+
+def open_labs() -> list[SimLab]:
+    """The simulated labs open in this process."""
+    return list(_OPEN)
+
+
+def _same_pose(intended: Any, pose: Any) -> bool:
+    """Whether a touchdown's intended contact is a measurement's pose (to G-code precision)."""
+    return (abs(intended.x - pose.x) < 1e-3 and abs(intended.y - pose.y) < 1e-3
+            and abs(intended.theta_deg - pose.theta_deg) < 1e-3)
 
 
 def camera_at(address: str) -> Any:
@@ -83,6 +100,7 @@ class SimLab:
         self.addresses: dict[str, str] = {}
         self.ports: dict[str, PtyPort] = {}
         self._dir: Path | None = None
+        self._keep_in: Path | None = None
         self._open = False
 
     # -- life cycle --
@@ -103,9 +121,17 @@ class SimLab:
                                 self.camera if self.truth_camera else None, self.truth_maps)
         self.truth = TruthLog(truth_dir / "events.jsonl")
         self.slide.log = self.truth
+        self.bench = cfg.resolve_bench(seed)
+        self._exchanges: list[dict] = []
+        self._write_bench(truth_dir)
+        self.contacts = ContactsFile(truth_dir / "contacts.jsonl")
+        self._batch: str | None = None  # the batch on the bed, in a campaign
+        self._pending: list[dict] = []  # touchdowns lifted, waiting for their measurement
+        self._contact_rng = np.random.default_rng([seed, 0xC0C8])  # poor contacts' noise
         self.head = ProbeHead(cfg.head.r0_mm, cfg.head.probe_mm)
         self.gantry = Gantry(self.slide, self.head, self.truth,
-                             cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm)
+                             cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm, self.bench,
+                             on_contact=self._contact_truth)
         self.faults = FaultPlan(cfg.faults, self.truth, seed)
 
         marlin_port = self._port("marlin")
@@ -113,7 +139,8 @@ class SimLab:
                                 marlin_port.flush_input)
         self._wire(marlin_port, self.marlin.on_line, self.marlin.halt, self.marlin.boot)
         leds_port = self._port("leds")
-        self.leds = LedBoard(cfg.leds, leds_port.write_line, self.faults, self.truth)
+        self.leds = LedBoard(cfg.leds, leds_port.write_line, self.faults, self.truth,
+                             self.bench.led_loss_pct_per_h)
         self._wire(leds_port, self.leds.on_line, self.leds.unplugged, self.leds.start)
         gauge_port = self._port("profilometer")
         self.gauge = Gauge(cfg.profilometer, self.gantry, gauge_port.write_line, seed)
@@ -139,6 +166,7 @@ class SimLab:
             "truth": str(truth_dir),
         }
         self._open = True
+        _OPEN.append(self)
         self._truth_dir = truth_dir
         self._camera_address = camera
         self._opened_slide: Any = self.slide  # presented as the first batch
@@ -182,17 +210,68 @@ class SimLab:
         slide = self._presented.get(batch)
         if slide is None:
             raise ValueError(f"slide '{batch}' was never presented to the camera")
+        # Every loaded slide lies on the bed as its exchange put it; the slide the lab opened
+        # with is on the bed already, so its load takes no modelled time (as before).
+        exchange = self._exchange(slide)
+        self.gantry.load(slide, exchange)  # refuses with the probe down, before any time
+        self._exchanges.append({"batch": batch, "seed": slide.config.seed,
+                                "dx_mm": exchange.dx, "dy_mm": exchange.dy,
+                                "rotation_deg": exchange.rotation_deg,
+                                "center_mm": list(exchange.center)})
+        self._write_bench(self._truth_dir)
         if slide is not self.slide:
-            self.gantry.load(slide)  # refuses with the probe down, before any time passes
             await clock.get().sleep(self.slide_exchange_s)
             slide.log = self.truth
             self.slide = slide
             self.camera = camera_at(self._camera_address)
         self._loaded.add(batch)
+        self._batch = batch
         del self._presented[batch]  # on the bed now; the one before it can be freed
         assert self._station_free is not None
         self._station_free.set()
         self.truth.record("slide_loaded", clock.get().now(), batch=batch, seed=slide.config.seed)
+
+    # -- the bench's truth --
+
+    def _exchange(self, slide: Any) -> Exchange:
+        """Where the next exchange puts ``slide`` on the bed, against where it was imaged."""
+        dx, dy, rot = self.bench.exchange_pose(len(self._exchanges))
+        g = slide.glass_mm
+        return Exchange(dx, dy, rot, (0.5 * (g[0] + g[2]), 0.5 * (g[1] + g[3])))
+
+    def _write_bench(self, truth_dir: Path) -> None:
+        doc = {"seed": self.bench.seed, "errors": self.bench.summary(),
+               "exchanges": self._exchanges}
+        (truth_dir / "bench.json").write_text(json.dumps(doc, indent=1))
+
+    def _contact_truth(self, touch: dict) -> None:
+        """A lift ended a touchdown: keep what it really did until its measurement names it."""
+        self._pending.append({**touch, "slide": self.slide, "batch": self._batch,
+                              "intensity": self.leds.intensity(asyncio.get_running_loop().time())})
+
+    def measured(self, film: str, pose_index: int, pose: Any) -> None:
+        """The run stored a measurement of ``film``'s pose ``pose_index`` at contact ``pose``:
+        its touchdowns (those intended there) go to ``contacts.jsonl`` named by it, with any
+        touchdown before them that no measurement claimed."""
+        mine = [k for k, t in enumerate(self._pending) if _same_pose(t["intended"], pose)]
+        if mine:
+            self._flush(mine[-1] + 1, film, pose_index, set(mine))
+
+    def _flush(self, upto: int, film: str | None = None, pose: int | None = None,
+               claimed: Collection[int] = ()) -> None:
+        for k, touch in enumerate(self._pending[:upto]):
+            named = k in claimed
+            line = contact_line(touch["slide"], self.head.probe_mm, touch,
+                                film if named else None, pose if named else None)
+            line["intensity"] = touch["intensity"]
+            if touch["batch"] is not None:
+                line["slide"] = touch["batch"]
+            self.contacts.append(line)
+        del self._pending[:upto]
+
+    def keep_truth_in(self, directory: Path) -> None:
+        """Copy the truth to ``directory`` as well when the lab closes (a run's sim-truth)."""
+        self._keep_in = directory
 
     def _port(self, name: str) -> PtyPort:
         assert self._dir is not None
@@ -218,8 +297,14 @@ class SimLab:
             port.close()
         await self.keithley.stop()
         _CAMERAS.pop(self.addresses.get("camera", ""), None)
+        if self in _OPEN:
+            _OPEN.remove(self)
+        self._flush(len(self._pending))  # touchdowns no measurement claimed
         self.truth.record("lab_close", clock.get().now())
         await asyncio.sleep(0)  # let the cancelled tasks finish
+        if self._keep_in is not None:
+            await asyncio.to_thread(shutil.copytree, self._truth_dir, self._keep_in,
+                                    dirs_exist_ok=True)
         if self._dir is not None:  # the links, and the truth unless it was kept elsewhere
             if self.truth_dir is None:
                 self.truth.keep_in_memory()  # its file goes with the directory
@@ -240,7 +325,9 @@ class SimLab:
         if not state.closed:
             return 0.0
         g_dark, g_ph = self.slide.conductance_along(state.a, state.b)
-        return float(g_dark + self.leds.illumination(t) * g_ph)
+        g = float(g_dark + self.leds.illumination(t) * g_ph)
+        contact = self.gantry.contact
+        return g if contact is None else contact.reading(g, self._contact_rng)
 
     def events(self, kind: str | None = None) -> list[dict]:
         """The truth log's events so far, optionally of one kind."""

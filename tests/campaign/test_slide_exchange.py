@@ -16,7 +16,9 @@ from labflow_sim.truth import load_slide
 def campaign(tmp_path_factory, small_slide_recipe, run_labflow):
     tmp = tmp_path_factory.mktemp("exchange")
     two_slides = small_slide_recipe("photoconductivity-campaign.yaml", tmp,
-                                    {"params: {count: 29}": "params: {count: 2}"})
+                                    {"params: {count: 29}": "params: {count: 2}",
+                                     # exact placement: G_ph against the intended line
+                                     "bench: realistic": "bench: ideal"})
     proc = run_labflow("run", two_slides, "--out", tmp / "run")
     assert proc.returncode == 0, proc.stderr
     store = Store(tmp / "run")
@@ -56,6 +58,19 @@ def test_the_next_slide_is_imaged_during_measurement_and_loaded_after_it(campaig
     assert len(ups) == len(downs) >= 16
     swap = t["slide_loaded", "1"]
     assert not any(d <= swap <= u for d, u in zip(downs, ups, strict=True))
+
+
+def test_each_touchdown_truth_names_its_slide(campaign):
+    rows, events, truth = campaign
+    lines = [json.loads(t) for t in (truth / "contacts.jsonl").read_text().splitlines()]
+    assert len(lines) == sum(e["kind"] == "touchdown" for e in events)
+    for batch in ("0", "1"):
+        mine = [line for line in lines if line["slide"] == batch]
+        assert [m["film"] for m in mine] == [r["film"] for r in rows if r["batch"] == batch]
+    # Each slide was loaded onto the bed: an exchange each, at zero on an exact bench.
+    exchanges = json.loads((truth / "bench.json").read_text())["exchanges"]
+    assert [e["batch"] for e in exchanges] == ["0", "1"]
+    assert all(e["dx_mm"] == e["dy_mm"] == e["rotation_deg"] == 0.0 for e in exchanges)
 
 
 def test_a_slide_cannot_be_exchanged_with_the_probe_down():

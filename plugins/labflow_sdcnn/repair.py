@@ -79,6 +79,9 @@ def repair(
     accepted: list[Pose] = []
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
+    # The fine search ranks by depth alone, so with the same accepted contacts it would find
+    # nothing again: remember how many were accepted when it last came up empty.
+    fine_failed_at: int | None = None
     step = max(1.0, rules.min_separation / 2)
     tip = 0.5 * rules.contact_length * math.pi / 180.0  # tip travel per degree of yaw
     for pose in poses:
@@ -96,11 +99,13 @@ def repair(
             cost = np.hypot(cand[:, 0] - want.x, cand[:, 1] - want.y)
             cost += tip * np.abs(cand[:, 2] - yaw)
         moved = _first_passing(cand, cost, region, accepted, rules)
-        if moved is None:
+        if moved is None and fine_failed_at != len(accepted):
             if fine is None:
                 fine = _candidates(region, rules, max(0.5, step / 2), yaw_step=2.0)
             cand = fine[_far_enough(fine, accepted, rules)]
             moved = _first_passing(cand, -cand[:, 3], region, accepted, rules)
+            if moved is None:
+                fine_failed_at = len(accepted)
         if moved is not None:
             accepted.append(moved)
     return accepted

@@ -114,3 +114,17 @@ def test_repair_finds_the_few_poses_that_fit_a_film_with_barely_room():
     fixed = repair([Pose(100.0, 100.0, 0.0)], film_region(mask), PX_RULES)
     assert len(fixed) == 1 and all(check_contacts(fixed, MaskRegion(mask), PX_RULES))
     assert abs(fixed[0].theta_deg - 22) < 3
+
+
+def test_repair_does_not_repeat_a_fine_search_that_found_nothing(monkeypatch):
+    import labflow_sdcnn.repair as repair_module
+
+    # A 4 mm film holds no contact: each pose gets its coarse search, but the fine search
+    # (by depth, the same for every pose while nothing is accepted) runs once.
+    calls = []
+    real = repair_module._first_passing
+    monkeypatch.setattr(repair_module, "_first_passing",
+                        lambda *a: calls.append(1) or real(*a))
+    small = film_region(disc(2.0 / MM_PER_PX))
+    assert repair([Pose(99.5, 99.5, 0.0)] * 3, small, PX_RULES) == []
+    assert len(calls) == 3 + 1

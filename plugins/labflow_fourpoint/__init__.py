@@ -5,7 +5,9 @@
   from ``sim-truth`` (simulation only: film outlines from the simulated slide);
 * benchmark ``measure`` (time per contact, point-by-point against buffered sweeps);
 * benchmark ``campaign`` (the paper's procedure against labflow's under the timing model, the
-  campaign recipe's wall time and memory).
+  campaign recipe's wall time and memory);
+* benchmark ``placement`` (where contacts really land on an ideal and a realistic simulated
+  bench, against the simulator's truth).
 
 See docs/instruments.md.
 """

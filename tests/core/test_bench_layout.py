@@ -20,8 +20,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 PLUGINS = ROOT / "plugins"
-BENCHMARKS = {"engine", "measure", "campaign", "maps", "planners", "poses", "sim", "sim-wire",
-              "vision"}
+BENCHMARKS = {"engine", "measure", "campaign", "maps", "placement", "planners", "poses", "sim",
+              "sim-wire", "vision"}
 
 
 def _modules() -> Iterator[tuple[str, Path]]:

@@ -1,10 +1,11 @@
-"""labflow_fourpoint's benchmarks, ``labflow bench measure`` and ``labflow bench campaign``
+"""labflow_fourpoint's benchmarks, ``labflow bench measure``, ``campaign`` and ``placement``
 (docs/benchmarks.md), and the code only they and the tests use.
 
 This entry holds each benchmark's name, help and arguments; the timed code imports only when
 a benchmark runs: ``measure`` and ``campaign`` (the two tables), ``throughput`` (the paper's
 procedure against labflow's under the timing model), ``soak`` (SIGKILL and ``--resume``),
-``simrecipe`` (the hand-placed-poses recipe on the simulated lab).
+``simrecipe`` (the hand-placed-poses recipe on the simulated lab), ``placement`` (where
+contacts really land, ideal bench against realistic, scored against the simulator's truth).
 """
 
 from __future__ import annotations
@@ -48,6 +49,27 @@ class CampaignBench:
         return run(args)
 
 
-def benchmarks() -> dict[str, MeasureBench | CampaignBench]:
+class PlacementBench:
+    help = "where contacts really land: ideal bench vs realistic, against the simulator's truth"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--slides", type=int, default=3,
+                            help="slides of the campaign recipe per bench (1-29)")
+        parser.add_argument("--json", metavar="FILE", help="also write both columns here")
+        parser.add_argument("--seed", type=int, default=0,
+                            help="lab seed: the first slide and the bench's drawn errors")
+        parser.add_argument("--recipe", metavar="FILE",
+                            help="a simulated recipe to run instead of the campaign recipe")
+        parser.add_argument("--bench", choices=("both", "ideal", "realistic"), default="both",
+                            help="which bench columns to run")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_fourpoint.bench.placement import run
+
+        return run(args)
+
+
+def benchmarks() -> dict[str, MeasureBench | CampaignBench | PlacementBench]:
     """Name -> benchmark, for ``labflow_register_benchmarks``."""
-    return {"measure": MeasureBench(), "campaign": CampaignBench()}
+    return {"measure": MeasureBench(), "campaign": CampaignBench(),
+            "placement": PlacementBench()}

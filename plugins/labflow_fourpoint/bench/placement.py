@@ -1,0 +1,294 @@
+"""`labflow bench placement`: where the contacts really land, on an ideal and a realistic bench.
+
+The default pipeline (capture, rectify, segment, SDCNN poses, plan, measure) runs through the
+full stack on the simulated lab twice, with ``bench: ideal`` and ``bench: realistic`` and the
+same seeds, and each run is scored against the simulator's truth (``sim-truth/contacts.jsonl``,
+one line per touchdown, DESIGN.md section 5) and the run's own store.
+
+The recipe is the campaign recipe (``recipes/photoconductivity-campaign.yaml``) cut to
+``--slides`` slides: slide 0 is imaged on the bed, every later one at the imaging station and
+then exchanged onto the bed, so the slide-exchange error counts too. The Rerun sink and the
+per-film analysis are left out: neither touches a contact.
+
+Scoring (pure functions of the truth lines and the stored films, so tests can give them
+hand-made inputs):
+
+* placement error: ``film_offset_true`` (where the midpoint really was, from the film's true
+  centroid) against the intended midpoint's offset from labflow's own centroid of that film
+  (from its stored region), so calibration, registration, segmentation and mechanics all count;
+* yaw error: ``actual`` yaw - ``intended`` yaw, as an undirected line's angle (within +-90 deg);
+* truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
+* G_ph error: each valid measurement's ``g_ph_S`` against the truth's G_ph along the line the
+  tips really touched (its last touchdown's ``actual`` pose), relative.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from labflow.errors import UsageError
+from labflow.geometry import MaskRegion, PolygonRegion, Pose, Region
+from labflow.tables import format_table
+
+BENCHES = ("ideal", "realistic")
+TRULY_VALID_MM = 0.3  # edge margin a contact must truly keep to count as truly valid
+RECIPE = Path(__file__).resolve().parents[3] / "recipes" / "photoconductivity-campaign.yaml"
+KEYS = ("contacts", "placement_median_mm", "placement_p95_mm", "placement_max_mm",
+        "yaw_p95_deg", "truly_valid_rate", "off_film", "overtravel_p01_mm",
+        "overtravel_p99_mm", "poor_rate", "g_ph_error_median", "per_hour")
+ROWS = [  # table label, key
+    ("contacts made", "contacts"),
+    ("placement error on the film, median mm", "placement_median_mm"),
+    ("placement error, p95 mm", "placement_p95_mm"),
+    ("placement error, max mm", "placement_max_mm"),
+    ("yaw error, p95 deg", "yaw_p95_deg"),
+    (f"truly valid (edge margin >= {TRULY_VALID_MM} mm), share", "truly_valid_rate"),
+    ("off the film (edge margin < 0)", "off_film"),
+    ("overtravel p1 mm", "overtravel_p01_mm"),
+    ("overtravel p99 mm", "overtravel_p99_mm"),
+    ("poor contacts, share", "poor_rate"),
+    ("G_ph error vs truth along the actual line, median", "g_ph_error_median"),
+    ("measurements per hour (simulated)", "per_hour"),
+]
+
+Contact = Mapping[str, Any]  # one line of contacts.jsonl
+FilmKey = tuple[str, str]  # (slide, film)
+TruthAlong = Callable[[str, Pose], float]  # (slide, actual pose) -> true G_ph along it, S
+
+
+# --- scoring: pure functions ------------------------------------------------------------------
+
+
+def region_centroid(region: Region) -> tuple[float, float]:
+    """The area centroid of a stored film region, in the region's frame (mm)."""
+    if isinstance(region, MaskRegion):
+        rows, cols = np.nonzero(region.mask)
+        if not len(rows):
+            raise ValueError("an empty film region has no centroid")
+        x, y = region.frame.to_mm(np.array([cols.mean(), rows.mean()]))
+        return float(x), float(y)
+    if isinstance(region, PolygonRegion):
+        v = region.vertices
+        x, y = v[:, 0], v[:, 1]
+        xn, yn = np.roll(x, -1), np.roll(y, -1)
+        cross = x * yn - xn * y
+        area = cross.sum() / 2
+        return float(((x + xn) * cross).sum() / (6 * area)), float(
+            ((y + yn) * cross).sum() / (6 * area))
+    raise ValueError(f"no centroid for a region of kind {type(region).__name__}")
+
+
+def slide_of(contact: Contact) -> str:
+    """The slide (the store's batch) a truth line belongs to; a one-slide run's is '0'."""
+    return str(contact.get("slide", "0"))
+
+
+def placement_error(contact: Contact, centroid: Sequence[float]) -> float:
+    """How far (mm) the midpoint landed from where labflow meant it, relative to the film."""
+    intended = np.asarray(contact["intended"][:2], float) - np.asarray(centroid, float)
+    true = np.asarray(contact["film_offset_true"], float)
+    return float(np.linalg.norm(true - intended))
+
+
+def yaw_error(contact: Contact) -> float:
+    """``actual`` yaw - ``intended`` yaw in degrees, within [-90, 90): a line has no heading."""
+    d = float(contact["actual"][2]) - float(contact["intended"][2])
+    return (d + 90.0) % 180.0 - 90.0
+
+
+def g_ph_errors(contacts: Sequence[Contact], measurements: Iterable[Mapping[str, Any]],
+                truth_along: TruthAlong) -> list[float]:
+    """Relative error of each valid measurement's ``g_ph_S`` against the truth along the line
+    its tips really touched (the pose's last touchdown: a re-seat replaces the first)."""
+    last: dict[tuple[str, str, int], Contact] = {}
+    for c in contacts:
+        last[slide_of(c), str(c["film"]), int(c["pose"])] = c
+    out = []
+    for m in measurements:
+        g = m["fields"].get("g_ph_S")
+        contact = last.get((str(m["batch"]), str(m["film"]), int(m["pose"])))
+        if not m["valid"] or g is None or contact is None:
+            continue
+        truth = truth_along(slide_of(contact), Pose(*map(float, contact["actual"])))
+        if truth > 0:
+            out.append(abs(float(g) / truth - 1.0))
+    return out
+
+
+def _stat(values: Sequence[float], q: float | None = None, *, largest: bool = False
+          ) -> float | None:
+    """Median (q None), the q-th percentile, or the largest value; None when there is none."""
+    if not len(values):
+        return None
+    a = np.asarray(values, float)
+    v = a.max() if largest else np.percentile(a, 50 if q is None else q)
+    return round(float(v), 6)
+
+
+def column(contacts: Sequence[Contact], centroids: Mapping[FilmKey, Sequence[float]],
+           g_ph_error: Sequence[float], per_hour: float) -> dict[str, Any]:
+    """One bench's figures (the ``KEYS``) from its truth lines, labflow's film centroids
+    (slide, film) -> (x, y) mm, the G_ph errors and the run's measurements per hour."""
+    missing = sorted({f"{slide_of(c)}/{c['film']}" for c in contacts
+                      if (slide_of(c), str(c["film"])) not in centroids})
+    if missing:
+        raise ValueError(f"touchdowns on films the store does not hold: {', '.join(missing)}")
+    placement = [placement_error(c, centroids[slide_of(c), str(c["film"])]) for c in contacts]
+    yaw = [abs(yaw_error(c)) for c in contacts]
+    margin = np.array([float(c["edge_margin_mm"]) for c in contacts])
+    overtravel = [float(c["overtravel_mm"]) for c in contacts]
+    n = len(contacts)
+    return {
+        "contacts": n,
+        "placement_median_mm": _stat(placement),
+        "placement_p95_mm": _stat(placement, 95),
+        "placement_max_mm": _stat(placement, largest=True),
+        "yaw_p95_deg": _stat(yaw, 95),
+        "truly_valid_rate": round(float(np.mean(margin >= TRULY_VALID_MM)), 6) if n else None,
+        "off_film": int(np.sum(margin < 0)),
+        "overtravel_p01_mm": _stat(overtravel, 1),
+        "overtravel_p99_mm": _stat(overtravel, 99),
+        "poor_rate": round(sum(bool(c["poor"]) for c in contacts) / n, 6) if n else None,
+        "g_ph_error_median": _stat(g_ph_error),
+        "per_hour": round(float(per_hour), 2),
+    }
+
+
+# --- running the pipeline ---------------------------------------------------------------------
+
+
+def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, truth_dir: Path,
+                 out: Path) -> Path:
+    """``recipe`` for one bench column: its ``sim-lab`` on ``bench`` and lab ``seed``, with its
+    truth kept in ``truth_dir``, ``slides`` slides captured, no sinks and no analysis."""
+    try:
+        doc = yaml.safe_load(recipe.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise UsageError(f"{recipe}: cannot read the recipe ({str(exc).splitlines()[0]})") from None
+    devices = doc.get("devices") if isinstance(doc, dict) else None
+    labs = [d for d in (devices or {}).values()
+            if isinstance(d, dict) and d.get("plugin") == "sim-lab"]
+    if len(labs) != 1:
+        raise UsageError(f"{recipe}: bench placement needs a recipe with one sim-lab device")
+    labs[0]["params"] = {**(labs[0].get("params") or {}), "seed": seed, "bench": bench,
+                         "truth_dir": str(truth_dir), "truth_maps": False}
+    capture = [s for s in doc.get("pipeline") or [] if s.get("stage") == "capture"]
+    counted = [s for s in capture if "count" in (s.get("params") or {})]
+    if counted:
+        counted[0]["params"]["count"] = slides
+    elif slides != 1:
+        raise UsageError(f"{recipe} images one slide: --slides {slides} needs a campaign recipe "
+                         "(a capture stage with a count)")
+    doc.pop("stream", None)
+    doc.pop("analysis", None)
+    path = out / f"{bench}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def read_contacts(run_dir: Path, truth_dir: Path) -> list[dict[str, Any]]:
+    """The run's ``sim-truth/contacts.jsonl`` (or the lab's truth directory's)."""
+    for path in (run_dir / "sim-truth" / "contacts.jsonl", truth_dir / "contacts.jsonl"):
+        if path.exists():
+            with path.open() as fh:
+                return [json.loads(line) for line in fh if line.strip()]
+    raise UsageError(f"{run_dir}: the simulated lab wrote no sim-truth/contacts.jsonl")
+
+
+def contact_length(recipe_path: Path) -> float:
+    """The simulated head's contact segment (outer tip to outer tip), mm."""
+    from labflow_sim.config import SimConfig
+
+    doc = yaml.safe_load(recipe_path.read_text())
+    lab = next(d for d in doc["devices"].values() if d.get("plugin") == "sim-lab")
+    head = (lab.get("params") or {}).get("head") or {}
+    return float(head.get("probe_mm", SimConfig().head.probe_mm))
+
+
+def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
+              ) -> dict[str, Any]:
+    """One finished run's column, from its truth and its store."""
+    from labflow.store import Store
+    from labflow_sim.truth import load_slide
+
+    contacts = read_contacts(run_dir, truth_dir)
+    store = Store(run_dir)
+    try:
+        centroids = {(batch, f.id): region_centroid(f.region) if f.region is not None
+                     else f.centroid for batch, f in store.film_objects()}
+        measurements = list(store.measurements())
+    finally:
+        store.close()
+    slides: dict[str, Any] = {}
+
+    def truth_along(slide: str, pose: Pose) -> float:
+        if slide not in slides:
+            one = truth_dir / "slides" / slide
+            slides[slide] = load_slide(one if (one / "slide.json").exists() else truth_dir)
+        a, b = pose.endpoints(probe_mm)
+        return float(slides[slide].conductance_along(a, b)[1])
+
+    errors = g_ph_errors(contacts, measurements, truth_along)
+    try:
+        return column(contacts, centroids, errors, per_hour)
+    except ValueError as exc:
+        raise UsageError(f"{run_dir}: {exc}") from None
+
+
+def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> dict[str, Any]:
+    """Run ``recipe`` on one bench through the full stack (unbounded simulated clock), score it."""
+    from labflow import clock as clocks
+    from labflow import recipe as recipes
+    from labflow.engine import Engine, compile_recipe
+    from labflow.runner import write_summary
+
+    out.mkdir(parents=True, exist_ok=True)
+    truth_dir, run_dir = out / f"{bench}-truth", out / bench
+    path = bench_recipe(recipe, bench, slides, seed, truth_dir, out)
+    clock = clocks.SimClock(math.inf)
+    engine = Engine(compile_recipe(recipes.load_checked(path)), run_dir, clock)
+    outcome = clock.run(engine.run)
+    write_summary(run_dir, outcome.summary)
+    if outcome.error or outcome.summary.get("state") != "finished":
+        raise UsageError(f"bench placement ({bench}): the run did not finish: "
+                         f"{outcome.error or outcome.summary.get('state')}")
+    return score_run(run_dir, truth_dir, contact_length(path), outcome.summary["per_hour"])
+
+
+def run(args: argparse.Namespace) -> int:
+    """``labflow bench placement``: print both columns, and write them with ``--json``."""
+    if not 1 <= args.slides <= 29:
+        raise UsageError("--slides must be between 1 and 29")
+    recipe = Path(args.recipe) if args.recipe else RECIPE
+    if not recipe.is_file():
+        raise UsageError(f"{recipe}: no such recipe")
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        raise UsageError(f"{args.json}: its folder does not exist")
+    benches = BENCHES if args.bench == "both" else (args.bench,)
+    t0 = time.perf_counter()
+    columns: dict[str, dict[str, Any]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for bench in benches:
+            columns[bench] = run_bench(recipe, bench, args.slides, args.seed, Path(tmp))
+    wall = time.perf_counter() - t0
+    print(f"{recipe.name}, {args.slides} slide(s), lab seed {args.seed}, "
+          f"{wall:.0f} s of wall time; figures per touchdown unless stated")
+    print(format_table(("", *benches),
+                       [(label, *("-" if columns[b][k] is None else columns[b][k]
+                                  for b in benches)) for label, k in ROWS]))
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(columns, indent=2) + "\n")
+        except OSError as exc:
+            raise UsageError(f"{args.json}: cannot write the JSON ({exc.strerror})") from None
+    return 0

@@ -18,6 +18,7 @@ from labflow_fourpoint.bench.placement import (
     bench_recipe,
     column,
     g_ph_errors,
+    owners,
     placement_error,
     region_centroid,
     yaw_error,
@@ -87,6 +88,16 @@ def test_yaw_error_is_the_undirected_lines_angle_difference(intended, actual, er
 # --- a bench's column -------------------------------------------------------------------------
 
 
+def row(x, y, film="A1", pose=0, g_ph=1e-8, valid=True, batch="0"):
+    """One stored measurement, as ``Store.measurements`` gives it."""
+    return {"batch": batch, "film": film, "pose": pose, "x_mm": x, "y_mm": y, "yaw_deg": 10.0,
+            "valid": valid, "fields": {"g_ph_S": g_ph}}
+
+
+def no_truth(slide, pose):
+    raise AssertionError("no G_ph truth is needed here")
+
+
 def four_contacts():
     """Four touchdowns on film A1 (labflow's centroid at the origin), each meant at (x, 0) and
     landing e mm further right: placement errors 0.1, 0.2, 0.3, 0.5 mm."""
@@ -103,7 +114,10 @@ def four_contacts():
 
 
 def test_a_column_from_hand_made_lines():
-    got = column(four_contacts(), {("0", "A1"): (0.0, 0.0)}, [0.01, 0.03, 0.02], 120.5)
+    # Truth G_ph 1e-8 S everywhere; measured 1.01, 1.03 and 1.02 times it (and one invalid).
+    rows = [row(1, 0, g_ph=1.01e-8), row(2, 0, g_ph=1.03e-8), row(3, 0, g_ph=1.02e-8),
+            row(4, 0, valid=False)]
+    got = column(four_contacts(), rows, {("0", "A1"): (0.0, 0.0)}, lambda s, p: 1e-8, 120.5)
     assert set(got) == set(KEYS)
     # Percentiles interpolate linearly between the sorted values (positions q/100 * (n - 1)).
     assert got == pytest.approx({
@@ -126,31 +140,49 @@ def test_a_column_matches_each_slides_lines_to_that_slides_films():
     # The same film name on two slides of a campaign, labflow's centroids 5 mm apart.
     lines = [line(slide="0", intended=(1, 0, 0), offset=(1, 0)),
              line(slide="1", intended=(6, 0, 0), offset=(1.4, 0))]
-    got = column(lines, {("0", "A1"): (0.0, 0.0), ("1", "A1"): (5.0, 0.0)}, [], 100.0)
+    got = column(lines, [], {("0", "A1"): (0.0, 0.0), ("1", "A1"): (5.0, 0.0)}, no_truth,
+                 100.0)
     assert got["placement_median_mm"] == pytest.approx(0.2)
     assert got["placement_max_mm"] == pytest.approx(0.4)
     assert got["g_ph_error_median"] is None  # no valid measurement: no figure, not a zero
 
 
+def test_a_touchdown_counts_against_the_film_labflow_measured_there():
+    # The truth names the film under the midpoint, B1; labflow measured A1 there, and it is
+    # A1's centroid (0, 0) the intended offset is taken from: (1, 0) against the true (1.2, 0).
+    lines = [line(film="B1", intended=(1, 0, 0), offset=(1.2, 0))]
+    centroids = {("0", "A1"): (0.0, 0.0), ("0", "B1"): (-5.0, 0.0)}
+    got = column(lines, [row(1.0, 0.0, film="A1")], centroids, lambda s, p: 1e-8, 100.0)
+    assert got["placement_max_mm"] == pytest.approx(0.2)
+
+
+def test_touchdowns_go_to_the_measurement_at_their_intended_midpoint():
+    lines = [line(intended=(10.0, 5.0, 0)), line(intended=(10.6, 5.0, 0)),
+             line(intended=(10.0, 5.0, 0), slide="1"), line(intended=(20.0, 5.0, 0))]
+    rows = [row(10.6, 5.0, pose=1), row(10.0004, 5.0003, pose=0), row(10.0, 5.0, batch="1")]
+    got = owners(lines, rows)
+    assert got[:3] == [rows[1], rows[0], rows[2]]
+    assert got[3] is None  # nothing was measured there
+
+
 def test_a_touchdown_on_a_film_the_store_lacks_is_named():
     with pytest.raises(ValueError, match="0/B7"):
-        column([line(film="B7")], {("0", "A1"): (0.0, 0.0)}, [], 100.0)
+        column([line(film="B7")], [], {("0", "A1"): (0.0, 0.0)}, no_truth, 100.0)
 
 
 def test_g_ph_is_scored_along_the_last_touchdowns_actual_line():
-    # Truth: G_ph rises with x along the actual line's midpoint, 1e-8 S at x = 0.
+    # Truth: G_ph rises with the actual line's x, 1e-8 S at x = 0.
     seen = []
 
     def truth_along(slide, pose):
         seen.append((slide, pose))
         return 1e-8 * (1 + pose.x)
 
-    lines = [line(pose=0, actual=(0.0, 0.0, 5.0)),  # re-seated: this one does not count
-             line(pose=0, actual=(1.0, 0.0, 5.0)),
-             line(pose=1, actual=(3.0, 0.0, 5.0))]
-    rows = [{"batch": "0", "film": "A1", "pose": 0, "valid": True, "fields": {"g_ph_S": 2.2e-8}},
-            {"batch": "0", "film": "A1", "pose": 1, "valid": False, "fields": {"g_ph_S": 1e-9}}]
-    assert g_ph_errors(lines, rows, truth_along) == pytest.approx([0.1])
+    lines = [line(pose=0, intended=(1, 0, 5), actual=(0.0, 0.0, 5.0)),  # re-seated: not this
+             line(pose=1, intended=(1, 0, 5), actual=(1.0, 0.0, 5.0)),
+             line(pose=2, intended=(3, 0, 5), actual=(3.0, 0.0, 5.0))]
+    rows = [row(1, 0, g_ph=2.2e-8), row(3, 0, pose=1, valid=False, g_ph=1e-9)]
+    assert g_ph_errors(lines, owners(lines, rows), truth_along) == pytest.approx([0.1])
     assert seen == [("0", Pose(1.0, 0.0, 5.0))]
 
 

@@ -53,7 +53,7 @@ class PlacementBench:
     help = "where contacts really land: ideal bench vs realistic, against the simulator's truth"
 
     def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--slides", type=int, default=3,
+        parser.add_argument("--slides", type=int, default=2,
                             help="slides of the campaign recipe per bench (1-29)")
         parser.add_argument("--json", metavar="FILE", help="also write both columns here")
         parser.add_argument("--seed", type=int, default=0,

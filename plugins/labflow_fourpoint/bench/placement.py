@@ -20,6 +20,10 @@ hand-made inputs):
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
 * G_ph error: each valid measurement's ``g_ph_S`` against the truth's G_ph along the line the
   tips really touched (its last touchdown's ``actual`` pose), relative.
+
+A touchdown belongs to the stored measurement whose pose is its ``intended`` midpoint (the
+truth's ``film`` and ``pose`` are the simulator's: the film under the actual midpoint and its
+touchdowns' count, which need not be labflow's pose index).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import json
 import math
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,8 +66,11 @@ ROWS = [  # table label, key
 ]
 
 Contact = Mapping[str, Any]  # one line of contacts.jsonl
+Row = Mapping[str, Any]  # one stored measurement, as ``Store.measurements`` gives it
 FilmKey = tuple[str, str]  # (slide, film)
 TruthAlong = Callable[[str, Pose], float]  # (slide, actual pose) -> true G_ph along it, S
+MATCH_MM = 0.05  # a touchdown is a measurement's when its intended midpoint is this close
+# (two contacts on a film are >= 0.5 mm apart, so this never picks the wrong one)
 
 
 # --- scoring: pure functions ------------------------------------------------------------------
@@ -93,6 +100,24 @@ def slide_of(contact: Contact) -> str:
     return str(contact.get("slide", "0"))
 
 
+def owners(contacts: Sequence[Contact], rows: Sequence[Row], tol_mm: float = MATCH_MM
+           ) -> list[Row | None]:
+    """The stored measurement each touchdown was made for (None if none): the one of its
+    slide whose pose is the touchdown's ``intended`` midpoint. A re-seated contact's
+    touchdowns all belong to its one measurement."""
+    by_slide: dict[str, list[Row]] = {}
+    for r in rows:
+        by_slide.setdefault(str(r["batch"]), []).append(r)
+    out: list[Row | None] = []
+    for c in contacts:
+        candidates = by_slide.get(slide_of(c), [])
+        x, y = (float(v) for v in c["intended"][:2])
+        dist = [math.hypot(r["x_mm"] - x, r["y_mm"] - y) for r in candidates]
+        best = int(np.argmin(dist)) if dist else -1
+        out.append(candidates[best] if dist and dist[best] <= tol_mm else None)
+    return out
+
+
 def placement_error(contact: Contact, centroid: Sequence[float]) -> float:
     """How far (mm) the midpoint landed from where labflow meant it, relative to the film."""
     intended = np.asarray(contact["intended"][:2], float) - np.asarray(centroid, float)
@@ -106,20 +131,20 @@ def yaw_error(contact: Contact) -> float:
     return (d + 90.0) % 180.0 - 90.0
 
 
-def g_ph_errors(contacts: Sequence[Contact], measurements: Iterable[Mapping[str, Any]],
+def g_ph_errors(contacts: Sequence[Contact], made_for: Sequence[Row | None],
                 truth_along: TruthAlong) -> list[float]:
     """Relative error of each valid measurement's ``g_ph_S`` against the truth along the line
-    its tips really touched (the pose's last touchdown: a re-seat replaces the first)."""
-    last: dict[tuple[str, str, int], Contact] = {}
-    for c in contacts:
-        last[slide_of(c), str(c["film"]), int(c["pose"])] = c
+    its tips really touched: its last touchdown's (a re-seat replaces the first)."""
+    last: dict[int, tuple[Row, Contact]] = {}
+    for c, row in zip(contacts, made_for, strict=True):
+        if row is not None:
+            last[id(row)] = (row, c)
     out = []
-    for m in measurements:
-        g = m["fields"].get("g_ph_S")
-        contact = last.get((str(m["batch"]), str(m["film"]), int(m["pose"])))
-        if not m["valid"] or g is None or contact is None:
+    for row, c in last.values():
+        g = row["fields"].get("g_ph_S")
+        if not row["valid"] or g is None:
             continue
-        truth = truth_along(slide_of(contact), Pose(*map(float, contact["actual"])))
+        truth = truth_along(slide_of(c), Pose(*map(float, c["actual"])))
         if truth > 0:
             out.append(abs(float(g) / truth - 1.0))
     return out
@@ -135,15 +160,23 @@ def _stat(values: Sequence[float], q: float | None = None, *, largest: bool = Fa
     return round(float(v), 6)
 
 
-def column(contacts: Sequence[Contact], centroids: Mapping[FilmKey, Sequence[float]],
-           g_ph_error: Sequence[float], per_hour: float) -> dict[str, Any]:
-    """One bench's figures (the ``KEYS``) from its truth lines, labflow's film centroids
-    (slide, film) -> (x, y) mm, the G_ph errors and the run's measurements per hour."""
-    missing = sorted({f"{slide_of(c)}/{c['film']}" for c in contacts
-                      if (slide_of(c), str(c["film"])) not in centroids})
+def column(contacts: Sequence[Contact], rows: Sequence[Row],
+           centroids: Mapping[FilmKey, Sequence[float]], truth_along: TruthAlong,
+           per_hour: float) -> dict[str, Any]:
+    """One bench's figures (the ``KEYS``) from its truth lines, its stored measurements,
+    labflow's film centroids ((slide, film) -> (x, y) mm), the truth's G_ph along a line and
+    the run's measurements per hour.
+
+    A touchdown's film is the one labflow measured there (the truth's film under the
+    midpoint when no measurement claims it).
+    """
+    made_for = owners(contacts, rows)
+    keys = [(slide_of(c), str(c["film"] if r is None else r["film"]))
+            for c, r in zip(contacts, made_for, strict=True)]
+    missing = sorted({"/".join(k) for k in keys if k not in centroids})
     if missing:
         raise ValueError(f"touchdowns on films the store does not hold: {', '.join(missing)}")
-    placement = [placement_error(c, centroids[slide_of(c), str(c["film"])]) for c in contacts]
+    placement = [placement_error(c, centroids[k]) for c, k in zip(contacts, keys, strict=True)]
     yaw = [abs(yaw_error(c)) for c in contacts]
     margin = np.array([float(c["edge_margin_mm"]) for c in contacts])
     overtravel = [float(c["overtravel_mm"]) for c in contacts]
@@ -159,7 +192,7 @@ def column(contacts: Sequence[Contact], centroids: Mapping[FilmKey, Sequence[flo
         "overtravel_p01_mm": _stat(overtravel, 1),
         "overtravel_p99_mm": _stat(overtravel, 99),
         "poor_rate": round(sum(bool(c["poor"]) for c in contacts) / n, 6) if n else None,
-        "g_ph_error_median": _stat(g_ph_error),
+        "g_ph_error_median": _stat(g_ph_errors(contacts, made_for, truth_along)),
         "per_hour": round(float(per_hour), 2),
     }
 
@@ -238,9 +271,8 @@ def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
         a, b = pose.endpoints(probe_mm)
         return float(slides[slide].conductance_along(a, b)[1])
 
-    errors = g_ph_errors(contacts, measurements, truth_along)
     try:
-        return column(contacts, centroids, errors, per_hour)
+        return column(contacts, measurements, centroids, truth_along, per_hour)
     except ValueError as exc:
         raise UsageError(f"{run_dir}: {exc}") from None
 

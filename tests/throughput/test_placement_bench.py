@@ -16,6 +16,7 @@ from labflow_fourpoint.bench.placement import (
     KEYS,
     RECIPE,
     bench_recipe,
+    by_slide,
     column,
     g_ph_errors,
     owners,
@@ -186,6 +187,20 @@ def test_g_ph_is_scored_along_the_last_touchdowns_actual_line():
     assert seen == [("0", Pose(1.0, 0.0, 5.0))]
 
 
+def test_by_slide_shows_each_slides_systematic_error_and_signed_g_ph():
+    # Slide 0: both contacts land 0.1 mm right of their intent; slide 1: 0.2 mm up, and its
+    # G_ph reads 2 % low with the LEDs at 98 %.
+    lines = [line(intended=(1, 0, 0), offset=(1.1, 0), intensity=0.99),
+             line(intended=(2, 0, 0), offset=(2.1, 0), intensity=0.99),
+             line(slide="1", intended=(1, 0, 0), offset=(1, 0.2), intensity=0.98)]
+    rows = [row(1, 0), row(2, 0), row(1, 0, batch="1", g_ph=0.98e-8)]
+    centroids = {("0", "A1"): (0.0, 0.0), ("1", "A1"): (0.0, 0.0)}
+    got = by_slide(lines, rows, centroids, lambda s, p: 1e-8)
+    assert [g[:5] for g in got] == [("0", 2, 0.1, 0.1, "+0.100, +0.000"),
+                                    ("1", 1, 0.2, 0.2, "+0.000, +0.200")]
+    assert [g[7:] for g in got] == [("+0.000%", 0.99), ("-2.000%", 0.98)]
+
+
 # --- the recipe it runs -----------------------------------------------------------------------
 
 
@@ -227,10 +242,15 @@ def test_bad_arguments_get_one_line(run_labflow, args, message):
 
 def test_one_small_slide_on_the_ideal_bench(tmp_path, small_slide_recipe, run_labflow):
     recipe = small_slide_recipe("photoconductivity-campaign.yaml", tmp_path)
-    out = tmp_path / "placement.json"
+    out, keep = tmp_path / "placement.json", tmp_path / "keep"
     proc = run_labflow("bench", "placement", "--recipe", recipe, "--slides", "1",
-                       "--bench", "ideal", "--json", out, timeout=180)
+                       "--bench", "ideal", "--json", out, "--keep", keep, timeout=180)
     assert proc.returncode == 0, proc.stderr
+    assert (keep / "ideal" / "store.sqlite").exists()
+    assert json.loads((keep / "ideal-truth" / "bench.json").read_text())
+    again = run_labflow("bench", "placement", "--recipe", recipe, "--slides", "1",
+                        "--bench", "ideal", "--keep", keep, timeout=120)
+    assert again.returncode != 0 and "exists already" in again.stderr
     got = json.loads(out.read_text())
     assert list(got) == ["ideal"]
     ideal = got["ideal"]
@@ -245,4 +265,4 @@ def test_one_small_slide_on_the_ideal_bench(tmp_path, small_slide_recipe, run_la
     assert 0 < ideal["overtravel_p01_mm"] <= ideal["overtravel_p99_mm"] < 0.2
     assert ideal["g_ph_error_median"] < 0.05
     assert 100 < ideal["per_hour"] < 200
-    assert "truly valid" in proc.stdout and "ideal" in proc.stdout
+    assert "truly valid" in proc.stdout and "by slide:" in proc.stdout

@@ -62,6 +62,8 @@ class PlacementBench:
                             help="a simulated recipe to run instead of the campaign recipe")
         parser.add_argument("--bench", choices=("both", "ideal", "realistic"), default="both",
                             help="which bench columns to run")
+        parser.add_argument("--keep", metavar="DIR",
+                            help="keep each bench's run and truth in DIR/<bench>[-truth]")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_fourpoint.bench.placement import run

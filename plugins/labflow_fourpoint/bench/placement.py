@@ -118,11 +118,28 @@ def owners(contacts: Sequence[Contact], rows: Sequence[Row], tol_mm: float = MAT
     return out
 
 
+def placement_vector(contact: Contact, centroid: Sequence[float]) -> np.ndarray:
+    """Where (dx, dy mm) the midpoint landed against where labflow meant it, on the film:
+    ``film_offset_true`` minus the intended midpoint's offset from labflow's ``centroid``."""
+    intended = np.asarray(contact["intended"][:2], float) - np.asarray(centroid, float)
+    return np.asarray(contact["film_offset_true"], float) - intended
+
+
 def placement_error(contact: Contact, centroid: Sequence[float]) -> float:
     """How far (mm) the midpoint landed from where labflow meant it, relative to the film."""
-    intended = np.asarray(contact["intended"][:2], float) - np.asarray(centroid, float)
-    true = np.asarray(contact["film_offset_true"], float)
-    return float(np.linalg.norm(true - intended))
+    return float(np.linalg.norm(placement_vector(contact, centroid)))
+
+
+def error_vectors(contacts: Sequence[Contact], made_for: Sequence[Row | None],
+                  centroids: Mapping[FilmKey, Sequence[float]]) -> list[np.ndarray]:
+    """Each touchdown's :func:`placement_vector`, on the film labflow measured there (the
+    truth's film under the midpoint when no measurement claims it)."""
+    keys = [(slide_of(c), str(c["film"] if r is None else r["film"]))
+            for c, r in zip(contacts, made_for, strict=True)]
+    missing = sorted({"/".join(k) for k in keys if k not in centroids})
+    if missing:
+        raise ValueError(f"touchdowns on films the store does not hold: {', '.join(missing)}")
+    return [placement_vector(c, centroids[k]) for c, k in zip(contacts, keys, strict=True)]
 
 
 def yaw_error(contact: Contact) -> float:
@@ -132,9 +149,10 @@ def yaw_error(contact: Contact) -> float:
 
 
 def g_ph_errors(contacts: Sequence[Contact], made_for: Sequence[Row | None],
-                truth_along: TruthAlong) -> list[float]:
+                truth_along: TruthAlong, signed: bool = False) -> list[float]:
     """Relative error of each valid measurement's ``g_ph_S`` against the truth along the line
-    its tips really touched: its last touchdown's (a re-seat replaces the first)."""
+    its tips really touched: its last touchdown's (a re-seat replaces the first). Absolute
+    values unless ``signed`` (then measured / truth - 1)."""
     last: dict[int, tuple[Row, Contact]] = {}
     for c, row in zip(contacts, made_for, strict=True):
         if row is not None:
@@ -146,7 +164,8 @@ def g_ph_errors(contacts: Sequence[Contact], made_for: Sequence[Row | None],
             continue
         truth = truth_along(slide_of(c), Pose(*map(float, c["actual"])))
         if truth > 0:
-            out.append(abs(float(g) / truth - 1.0))
+            error = float(g) / truth - 1.0
+            out.append(error if signed else abs(error))
     return out
 
 
@@ -167,16 +186,10 @@ def column(contacts: Sequence[Contact], rows: Sequence[Row],
     labflow's film centroids ((slide, film) -> (x, y) mm), the truth's G_ph along a line and
     the run's measurements per hour.
 
-    A touchdown's film is the one labflow measured there (the truth's film under the
-    midpoint when no measurement claims it).
+    A touchdown's film is the one labflow measured there (:func:`error_vectors`).
     """
     made_for = owners(contacts, rows)
-    keys = [(slide_of(c), str(c["film"] if r is None else r["film"]))
-            for c, r in zip(contacts, made_for, strict=True)]
-    missing = sorted({"/".join(k) for k in keys if k not in centroids})
-    if missing:
-        raise ValueError(f"touchdowns on films the store does not hold: {', '.join(missing)}")
-    placement = [placement_error(c, centroids[k]) for c, k in zip(contacts, keys, strict=True)]
+    placement = [float(np.linalg.norm(v)) for v in error_vectors(contacts, made_for, centroids)]
     yaw = [abs(yaw_error(c)) for c in contacts]
     margin = np.array([float(c["edge_margin_mm"]) for c in contacts])
     overtravel = [float(c["overtravel_mm"]) for c in contacts]
@@ -195,6 +208,34 @@ def column(contacts: Sequence[Contact], rows: Sequence[Row],
         "g_ph_error_median": _stat(g_ph_errors(contacts, made_for, truth_along)),
         "per_hour": round(float(per_hour), 2),
     }
+
+
+SLIDE_HEADER = ("bench", "slide", "contacts", "placement median mm", "p95 mm",
+                "mean error dx, dy mm", "truly valid", "yaw p95 deg", "G_ph error (signed)",
+                "LED intensity")
+
+
+def by_slide(contacts: Sequence[Contact], rows: Sequence[Row],
+             centroids: Mapping[FilmKey, Sequence[float]], truth_along: TruthAlong
+             ) -> list[tuple[Any, ...]]:
+    """Per slide (the ``SLIDE_HEADER`` after the bench): contacts, placement median and p95,
+    the mean placement vector (a systematic error shows here), the truly valid share, the
+    yaw p95, and the medians of the signed G_ph error and of the LEDs' relative intensity."""
+    out = []
+    for slide in sorted({slide_of(c) for c in contacts}, key=lambda s: (len(s), s)):
+        these = [c for c in contacts if slide_of(c) == slide]
+        mine = [r for r in rows if str(r["batch"]) == slide]
+        col = column(these, mine, centroids, truth_along, 0.0)
+        made_for = owners(these, mine)
+        mean = np.mean(error_vectors(these, made_for, centroids), axis=0)
+        signed = _stat(g_ph_errors(these, made_for, truth_along, signed=True))
+        intensity = _stat([float(c["intensity"]) for c in these if "intensity" in c])
+        out.append((slide, col["contacts"], col["placement_median_mm"],
+                    col["placement_p95_mm"], f"{mean[0]:+.3f}, {mean[1]:+.3f}",
+                    col["truly_valid_rate"], col["yaw_p95_deg"],
+                    "-" if signed is None else f"{signed:+.3%}",
+                    "-" if intensity is None else intensity))
+    return out
 
 
 # --- running the pipeline ---------------------------------------------------------------------
@@ -249,8 +290,8 @@ def contact_length(recipe_path: Path) -> float:
 
 
 def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
-              ) -> dict[str, Any]:
-    """One finished run's column, from its truth and its store."""
+              ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
+    """One finished run's column and its :func:`by_slide` rows, from its truth and store."""
     from labflow.store import Store
     from labflow_sim.truth import load_slide
 
@@ -272,13 +313,16 @@ def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
         return float(slides[slide].conductance_along(a, b)[1])
 
     try:
-        return column(contacts, measurements, centroids, truth_along, per_hour)
+        return (column(contacts, measurements, centroids, truth_along, per_hour),
+                by_slide(contacts, measurements, centroids, truth_along))
     except ValueError as exc:
         raise UsageError(f"{run_dir}: {exc}") from None
 
 
-def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> dict[str, Any]:
-    """Run ``recipe`` on one bench through the full stack (unbounded simulated clock), score it."""
+def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
+              ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
+    """Run ``recipe`` on one bench through the full stack (unbounded simulated clock) in
+    ``out/<bench>`` (its truth in ``out/<bench>-truth``), and score it (:func:`score_run`)."""
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
@@ -286,6 +330,8 @@ def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> di
 
     out.mkdir(parents=True, exist_ok=True)
     truth_dir, run_dir = out / f"{bench}-truth", out / bench
+    if run_dir.exists():
+        raise UsageError(f"{run_dir} exists already: keep each bench run in a new folder")
     path = bench_recipe(recipe, bench, slides, seed, truth_dir, out)
     clock = clocks.SimClock(math.inf)
     engine = Engine(compile_recipe(recipes.load_checked(path)), run_dir, clock)
@@ -307,17 +353,28 @@ def run(args: argparse.Namespace) -> int:
     if args.json and not Path(args.json).resolve().parent.is_dir():
         raise UsageError(f"{args.json}: its folder does not exist")
     benches = BENCHES if args.bench == "both" else (args.bench,)
+    keep = Path(args.keep) if args.keep else None
+    taken = [str(keep / b) for b in benches if keep is not None and (keep / b).exists()]
+    if taken:
+        raise UsageError(f"{taken[0]} exists already: keep each bench run in a new folder")
     t0 = time.perf_counter()
     columns: dict[str, dict[str, Any]] = {}
+    slides: list[tuple[Any, ...]] = []
     with tempfile.TemporaryDirectory() as tmp:
+        out = keep or Path(tmp)
         for bench in benches:
-            columns[bench] = run_bench(recipe, bench, args.slides, args.seed, Path(tmp))
+            columns[bench], rows = run_bench(recipe, bench, args.slides, args.seed, out)
+            slides += [(bench, *r) for r in rows]
     wall = time.perf_counter() - t0
     print(f"{recipe.name}, {args.slides} slide(s), lab seed {args.seed}, "
           f"{wall:.0f} s of wall time; figures per touchdown unless stated")
     print(format_table(("", *benches),
                        [(label, *("-" if columns[b][k] is None else columns[b][k]
                                   for b in benches)) for label, k in ROWS]))
+    print("\nby slide:")
+    print(format_table(SLIDE_HEADER, slides))
+    if args.keep:
+        print(f"runs and truth (bench.json, contacts.jsonl) kept in {args.keep}")
     if args.json:
         try:
             Path(args.json).write_text(json.dumps(columns, indent=2) + "\n")

@@ -236,14 +236,14 @@ def test_a_touchdown_is_recorded_with_what_it_really_did(tmp_path):
             g_dark, _ = lab.slide.conductance_along(pressed.a, pressed.b)
             read = lab.conductance(asyncio.get_running_loop().time())
             await _move_to(lab, above)
-            return (film, (cx, cy), pressed, float(g_dark), read, lab.contacts.lines(),
-                    top - floor)
+            return film, (cx, cy), pressed, float(g_dark), read, top - floor
 
-    film, (cx, cy), pressed, g_dark, read, lines, tilt = SimClock(1e5).run(main)
-    (line,) = lines
+    film, (cx, cy), pressed, g_dark, read, tilt = SimClock(1e5).run(main)
+    # No run stored a measurement here: the line is written as the lab closes, unnamed.
+    (line,) = [json.loads(t) for t in (tmp_path / "contacts.jsonl").read_text().splitlines()]
     t = math.radians(40.0)
     actual = [cx + 0.4 * math.sin(t), cy - 0.4 * math.cos(t), 40.0]
-    assert line["film"] == film.id and line["pose"] == 0 and "slide" not in line
+    assert line["film"] == film.id and line["pose"] is None and "slide" not in line
     assert line["intended"] == pytest.approx([cx, cy, 40.0], abs=1e-9)
     assert line["actual"] == pytest.approx(actual, abs=1e-9)
     assert line["actual"] == pytest.approx(pressed.pose.as_list(), abs=1e-12)
@@ -285,3 +285,24 @@ def test_the_fixtures_marks_are_detected_with_the_configured_noise(camera):
     assert np.array_equal(exact.robot_mm, noisy.robot_mm)
     rms = float(np.sqrt(np.mean((noisy.image_px - exact.image_px) ** 2)))
     assert rms == pytest.approx(0.3, rel=0.1)
+
+
+@pytest.mark.parametrize(("bench", "says"), [
+    ("{arm_length_error_mm: 0.5}",
+     "devices.lab.params.bench.arm_length_error_mm: Input should be less than or equal to 0.4"),
+    ("{preset: ideal, backlash_mm: 0.05}", "unknown key 'backlash_mm'"),
+    ("perfect", "devices.lab.params.bench.preset: Input should be 'realistic' or 'ideal'"),
+])
+def test_labflow_check_refuses_a_bad_override_in_one_line(tmp_path, capsys, bench, says):
+    from labflow.cli import main
+
+    root = Path(__file__).resolve().parents[2]
+    text = (root / "recipes" / "photoconductivity.yaml").read_text()
+    assert "bench: realistic" in text
+    text = text.replace("bench: realistic", f"bench: {bench}")
+    path = tmp_path / "recipe.yaml"
+    path.write_text(text)
+    assert main(["check", str(path)]) != 0
+    err = capsys.readouterr().err.strip()
+    line = next(i for i, t in enumerate(text.splitlines(), 1) if "bench:" in t)
+    assert len(err.splitlines()) == 1 and f"recipe.yaml:{line}: " in err and says in err

@@ -205,10 +205,11 @@ def test_by_slide_shows_each_slides_systematic_error_and_signed_g_ph():
 
 
 def test_the_bench_recipe_sets_the_bench_and_seed_and_drops_sinks(tmp_path):
-    path = bench_recipe(RECIPE, "ideal", 2, 7, tmp_path / "truth", tmp_path)
+    path = bench_recipe(RECIPE, "ideal", 2, 7, tmp_path)
     doc = yaml.safe_load(path.read_text())
     lab = doc["devices"]["lab"]["params"]
-    assert (lab["bench"], lab["seed"], lab["truth_dir"]) == ("ideal", 7, str(tmp_path / "truth"))
+    assert (lab["bench"], lab["seed"]) == ("ideal", 7)
+    assert "truth_dir" not in lab  # each run's truth is its own sim-truth/
     capture = next(s for s in doc["pipeline"] if s["stage"] == "capture")
     assert capture["params"]["count"] == 2
     assert "stream" not in doc and "analysis" not in doc
@@ -218,11 +219,10 @@ def test_the_bench_recipe_sets_the_bench_and_seed_and_drops_sinks(tmp_path):
 
 def test_several_slides_of_a_one_slide_recipe_is_one_clear_error(tmp_path):
     with pytest.raises(UsageError, match="needs a campaign recipe"):
-        bench_recipe(ROOT / "recipes" / "photoconductivity.yaml", "ideal", 2, 0, tmp_path,
-                     tmp_path)
+        bench_recipe(ROOT / "recipes" / "photoconductivity.yaml", "ideal", 2, 0, tmp_path)
     with pytest.raises(UsageError, match="one sim-lab device"):
         bench_recipe(ROOT / "recipes" / "photoconductivity-bench.yaml", "ideal", 1, 0,
-                     tmp_path, tmp_path)
+                     tmp_path)
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -237,6 +237,14 @@ def test_bad_arguments_get_one_line(run_labflow, args, message):
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+def test_keep_refuses_a_folder_that_holds_a_run_already(tmp_path, run_labflow):
+    (tmp_path / "ideal").mkdir()
+    proc = run_labflow("bench", "placement", "--bench", "ideal", "--keep", tmp_path,
+                       timeout=120)
+    assert proc.returncode != 0 and "exists already" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
 # --- end to end -------------------------------------------------------------------------------
 
 
@@ -247,10 +255,7 @@ def test_one_small_slide_on_the_ideal_bench(tmp_path, small_slide_recipe, run_la
                        "--bench", "ideal", "--json", out, "--keep", keep, timeout=180)
     assert proc.returncode == 0, proc.stderr
     assert (keep / "ideal" / "store.sqlite").exists()
-    assert json.loads((keep / "ideal-truth" / "bench.json").read_text())
-    again = run_labflow("bench", "placement", "--recipe", recipe, "--slides", "1",
-                        "--bench", "ideal", "--keep", keep, timeout=120)
-    assert again.returncode != 0 and "exists already" in again.stderr
+    assert json.loads((keep / "ideal" / "sim-truth" / "bench.json").read_text())
     got = json.loads(out.read_text())
     assert list(got) == ["ideal"]
     ideal = got["ideal"]

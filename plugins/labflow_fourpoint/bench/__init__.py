@@ -63,7 +63,7 @@ class PlacementBench:
         parser.add_argument("--bench", choices=("both", "ideal", "realistic"), default="both",
                             help="which bench columns to run")
         parser.add_argument("--keep", metavar="DIR",
-                            help="keep each bench's run and truth in DIR/<bench>[-truth]")
+                            help="keep each bench's run (its truth in sim-truth/) in DIR/<bench>")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_fourpoint.bench.placement import run

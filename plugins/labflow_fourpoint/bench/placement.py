@@ -241,10 +241,10 @@ def by_slide(contacts: Sequence[Contact], rows: Sequence[Row],
 # --- running the pipeline ---------------------------------------------------------------------
 
 
-def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, truth_dir: Path,
-                 out: Path) -> Path:
-    """``recipe`` for one bench column: its ``sim-lab`` on ``bench`` and lab ``seed``, with its
-    truth kept in ``truth_dir``, ``slides`` slides captured, no sinks and no analysis."""
+def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> Path:
+    """``recipe`` for one bench column, written to ``out``: its ``sim-lab`` on ``bench`` and
+    lab ``seed`` (its truth only in the run's ``sim-truth/``), ``slides`` slides captured,
+    no sinks and no analysis."""
     try:
         doc = yaml.safe_load(recipe.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -254,8 +254,8 @@ def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, truth_dir: Pa
             if isinstance(d, dict) and d.get("plugin") == "sim-lab"]
     if len(labs) != 1:
         raise UsageError(f"{recipe}: bench placement needs a recipe with one sim-lab device")
-    labs[0]["params"] = {**(labs[0].get("params") or {}), "seed": seed, "bench": bench,
-                         "truth_dir": str(truth_dir), "truth_maps": False}
+    params = {k: v for k, v in (labs[0].get("params") or {}).items() if k != "truth_dir"}
+    labs[0]["params"] = {**params, "seed": seed, "bench": bench, "truth_maps": False}
     capture = [s for s in doc.get("pipeline") or [] if s.get("stage") == "capture"]
     counted = [s for s in capture if "count" in (s.get("params") or {})]
     if counted:
@@ -270,13 +270,13 @@ def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, truth_dir: Pa
     return path
 
 
-def read_contacts(run_dir: Path, truth_dir: Path) -> list[dict[str, Any]]:
-    """The run's ``sim-truth/contacts.jsonl`` (or the lab's truth directory's)."""
-    for path in (run_dir / "sim-truth" / "contacts.jsonl", truth_dir / "contacts.jsonl"):
-        if path.exists():
-            with path.open() as fh:
-                return [json.loads(line) for line in fh if line.strip()]
-    raise UsageError(f"{run_dir}: the simulated lab wrote no sim-truth/contacts.jsonl")
+def read_contacts(truth: Path) -> list[dict[str, Any]]:
+    """A run's ``sim-truth/contacts.jsonl``."""
+    path = truth / "contacts.jsonl"
+    if not path.exists():
+        raise UsageError(f"{path.parent}: the simulated lab wrote no contacts.jsonl here")
+    with path.open() as fh:
+        return [json.loads(line) for line in fh if line.strip()]
 
 
 def contact_length(recipe_path: Path) -> float:
@@ -289,13 +289,14 @@ def contact_length(recipe_path: Path) -> float:
     return float(head.get("probe_mm", SimConfig().head.probe_mm))
 
 
-def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
+def score_run(run_dir: Path, probe_mm: float, per_hour: float
               ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
     """One finished run's column and its :func:`by_slide` rows, from its truth and store."""
     from labflow.store import Store
     from labflow_sim.truth import load_slide
 
-    contacts = read_contacts(run_dir, truth_dir)
+    truth = run_dir / "sim-truth"
+    contacts = read_contacts(truth)
     store = Store(run_dir)
     try:
         centroids = {(batch, f.id): region_centroid(f.region) if f.region is not None
@@ -307,8 +308,8 @@ def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
 
     def truth_along(slide: str, pose: Pose) -> float:
         if slide not in slides:
-            one = truth_dir / "slides" / slide
-            slides[slide] = load_slide(one if (one / "slide.json").exists() else truth_dir)
+            one = truth / "slides" / slide  # a campaign's; a one-slide run's is the top
+            slides[slide] = load_slide(one if (one / "slide.json").exists() else truth)
         a, b = pose.endpoints(probe_mm)
         return float(slides[slide].conductance_along(a, b)[1])
 
@@ -322,17 +323,17 @@ def score_run(run_dir: Path, truth_dir: Path, probe_mm: float, per_hour: float
 def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
               ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
     """Run ``recipe`` on one bench through the full stack (unbounded simulated clock) in
-    ``out/<bench>`` (its truth in ``out/<bench>-truth``), and score it (:func:`score_run`)."""
+    ``out/<bench>`` (its truth in ``sim-truth/`` there), and score it (:func:`score_run`)."""
     from labflow import clock as clocks
     from labflow import recipe as recipes
     from labflow.engine import Engine, compile_recipe
     from labflow.runner import write_summary
 
     out.mkdir(parents=True, exist_ok=True)
-    truth_dir, run_dir = out / f"{bench}-truth", out / bench
+    run_dir = out / bench
     if run_dir.exists():
         raise UsageError(f"{run_dir} exists already: keep each bench run in a new folder")
-    path = bench_recipe(recipe, bench, slides, seed, truth_dir, out)
+    path = bench_recipe(recipe, bench, slides, seed, out)
     clock = clocks.SimClock(math.inf)
     engine = Engine(compile_recipe(recipes.load_checked(path)), run_dir, clock)
     outcome = clock.run(engine.run)
@@ -340,7 +341,7 @@ def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
     if outcome.error or outcome.summary.get("state") != "finished":
         raise UsageError(f"bench placement ({bench}): the run did not finish: "
                          f"{outcome.error or outcome.summary.get('state')}")
-    return score_run(run_dir, truth_dir, contact_length(path), outcome.summary["per_hour"])
+    return score_run(run_dir, contact_length(path), outcome.summary["per_hour"])
 
 
 def run(args: argparse.Namespace) -> int:

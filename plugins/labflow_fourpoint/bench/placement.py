@@ -21,9 +21,10 @@ hand-made inputs):
 * G_ph error: each valid measurement's ``g_ph_S`` against the truth's G_ph along the line the
   tips really touched (its last touchdown's ``actual`` pose), relative.
 
-A touchdown belongs to the stored measurement whose pose is its ``intended`` midpoint (the
-truth's ``film`` and ``pose`` are the simulator's: the film under the actual midpoint and its
-touchdowns' count, which need not be labflow's pose index).
+A touchdown belongs to the stored measurement whose pose is its ``intended`` midpoint, joined
+here from the store rather than taken from the truth's own ``film`` and ``pose`` naming, so the
+benchmark does not rest on the simulator's join; a touchdown no measurement claims keeps the
+truth's ``film``.
 """
 
 from __future__ import annotations

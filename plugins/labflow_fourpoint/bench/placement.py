@@ -6,9 +6,9 @@ same seeds, and each run is scored against the simulator's truth (``sim-truth/co
 one line per touchdown, DESIGN.md section 5) and the run's own store.
 
 The recipe is the campaign recipe (``recipes/photoconductivity-campaign.yaml``) cut to
-``--slides`` slides: slide 0 is imaged on the bed, every later one at the imaging station and
-then exchanged onto the bed, so the slide-exchange error counts too. The Rerun sink and the
-per-film analysis are left out: neither touches a contact.
+``--slides`` slides: each slide is imaged at the imaging station and then exchanged onto the
+bed, so the slide-exchange error counts too. The Rerun sink and the per-film analysis are left
+out: neither touches a contact.
 
 Scoring (pure functions of the truth lines and the stored films, so tests can give them
 hand-made inputs):

@@ -13,7 +13,6 @@ import yaml
 from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose
 from labflow_fourpoint.bench.placement import (
-    KEYS,
     RECIPE,
     bench_recipe,
     by_slide,
@@ -26,6 +25,10 @@ from labflow_fourpoint.bench.placement import (
 )
 
 ROOT = Path(__file__).resolve().parents[2]
+# The JSON's keys, as DESIGN.md section 5 fixes them.
+KEYS = {"contacts", "placement_median_mm", "placement_p95_mm", "placement_max_mm",
+        "yaw_p95_deg", "truly_valid_rate", "off_film", "overtravel_p01_mm", "overtravel_p99_mm",
+        "poor_rate", "g_ph_error_median", "per_hour"}
 
 
 def line(film="A1", pose=0, intended=(0.0, 0.0, 0.0), actual=(0.0, 0.0, 0.0),
@@ -119,7 +122,7 @@ def test_a_column_from_hand_made_lines():
     rows = [row(1, 0, g_ph=1.01e-8), row(2, 0, g_ph=1.03e-8), row(3, 0, g_ph=1.02e-8),
             row(4, 0, valid=False)]
     got = column(four_contacts(), rows, {("0", "A1"): (0.0, 0.0)}, lambda s, p: 1e-8, 120.5)
-    assert set(got) == set(KEYS)
+    assert set(got) == KEYS
     # Percentiles interpolate linearly between the sorted values (positions q/100 * (n - 1)).
     assert got == pytest.approx({
         "contacts": 4,
@@ -259,7 +262,7 @@ def test_one_small_slide_on_the_ideal_bench(tmp_path, small_slide_recipe, run_la
     got = json.loads(out.read_text())
     assert list(got) == ["ideal"]
     ideal = got["ideal"]
-    assert set(ideal) == set(KEYS)
+    assert set(ideal) == KEYS
     assert ideal["contacts"] >= 12
     # The ideal bench: only calibration and segmentation move a contact off its intent.
     assert ideal["placement_median_mm"] < 0.2

@@ -48,10 +48,7 @@ from labflow.tables import format_table
 BENCHES = ("ideal", "realistic")
 TRULY_VALID_MM = 0.3  # edge margin a contact must truly keep to count as truly valid
 RECIPE = Path(__file__).resolve().parents[3] / "recipes" / "photoconductivity-campaign.yaml"
-KEYS = ("contacts", "placement_median_mm", "placement_p95_mm", "placement_max_mm",
-        "yaw_p95_deg", "truly_valid_rate", "off_film", "overtravel_p01_mm",
-        "overtravel_p99_mm", "poor_rate", "g_ph_error_median", "per_hour")
-ROWS = [  # table label, key
+ROWS = [  # table label, JSON key (DESIGN.md section 5)
     ("contacts made", "contacts"),
     ("placement error on the film, median mm", "placement_median_mm"),
     ("placement error, p95 mm", "placement_p95_mm"),
@@ -65,6 +62,7 @@ ROWS = [  # table label, key
     ("G_ph error vs truth along the actual line, median", "g_ph_error_median"),
     ("measurements per hour (simulated)", "per_hour"),
 ]
+KEYS = tuple(key for _, key in ROWS)
 
 Contact = Mapping[str, Any]  # one line of contacts.jsonl
 Row = Mapping[str, Any]  # one stored measurement, as ``Store.measurements`` gives it
@@ -93,7 +91,7 @@ def region_centroid(region: Region) -> tuple[float, float]:
         area = cross.sum() / 2
         return float(((x + xn) * cross).sum() / (6 * area)), float(
             ((y + yn) * cross).sum() / (6 * area))
-    raise ValueError(f"no centroid for a region of kind {type(region).__name__}")
+    raise ValueError("a film region that is neither a mask nor a polygon has no centroid here")
 
 
 def slide_of(contact: Contact) -> str:

@@ -159,6 +159,13 @@ class PolygonRegion:
         x, y = self.vertices[:, 0], self.vertices[:, 1]
         return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
+    def centroid(self) -> np.ndarray:
+        """The area centroid (x, y), in the polygon's units."""
+        x, y = self.vertices[:, 0], self.vertices[:, 1]
+        xn, yn = np.roll(x, -1), np.roll(y, -1)
+        cross = x * yn - xn * y
+        return np.array([np.sum((x + xn) * cross), np.sum((y + yn) * cross)]) / (3.0 * cross.sum())
+
 
 def _cells(coord: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per axis: the cell a bilinear read starts from, the fraction into it, and whether the
@@ -269,6 +276,13 @@ class MaskRegion:
 
     def area(self) -> float:
         return float(self.mask.sum()) * self.frame.mm_per_px**2
+
+    def centroid(self) -> np.ndarray:
+        """The area centroid (x, y) of the mask's pixels, in the frame's mm."""
+        rows, cols = np.nonzero(self.mask)
+        if not len(rows):
+            raise ValueError("an empty region has no centroid")
+        return self.frame.to_mm(np.array([cols.mean(), rows.mean()]))
 
 
 # --- The contact-validity check -------------------------------------------------------------

@@ -93,15 +93,6 @@ def load_slide(truth_dir: str | Path) -> Slide:
     return slide
 
 
-def _centroid(vertices: np.ndarray) -> np.ndarray:
-    """The area centroid of a simple polygon."""
-    x, y = vertices[:, 0], vertices[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = 0.5 * float(np.sum(cross))
-    return np.array([np.sum((x + x1) * cross), np.sum((y + y1) * cross)]) / (6.0 * area)
-
-
 def contact_line(slide: Slide, probe_mm: float, touch: dict, film_id: str | None = None,
                  pose: int | None = None) -> dict[str, Any]:
     """One touchdown's truth (``contacts.jsonl``), from the gantry's record of it.
@@ -125,7 +116,7 @@ def contact_line(slide: Slide, probe_mm: float, touch: dict, film_id: str | None
         "pose": pose,
         "intended": intended.as_list(),
         "actual": actual.as_list(),
-        "film_offset_true": (mid - _centroid(film.outline.vertices)).tolist(),
+        "film_offset_true": (mid - film.region.centroid()).tolist(),
         "edge_margin_mm": film.region.clearance(a, b),
         "overtravel_mm": touch["overtravel_mm"],
         "contact_ohm": contact.ohm,

@@ -160,3 +160,19 @@ def test_grid_read_equals_the_point_read_everywhere():
     ys = np.linspace(-3.5, 9.0, 29)
     grid = np.stack(np.meshgrid(xs, ys), -1)
     assert np.array_equal(region.signed_distance_grid(xs, ys), region.signed_distance(grid))
+
+
+def test_a_region_knows_its_area_centroid():
+    # An L of two unit squares and one more: the centroid is pulled towards the long arm.
+    ell = PolygonRegion(np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], float))
+    assert ell.centroid() == pytest.approx([5 / 6, 5 / 6])
+    # The same L as a mask, 10 px per unit, in a frame whose origin is offset.
+    mask = np.zeros((20, 20), bool)
+    mask[:10, :] = True
+    mask[:, :10] = True
+    frame = PixelFrame(origin=(5.0, 3.0), mm_per_px=0.1)
+    # 5/6 of a unit from the L's outer edges, which lie half a pixel before pixel 0's centre.
+    at = 0.1 * (10 * 5 / 6 - 0.5)
+    assert MaskRegion(mask, frame).centroid() == pytest.approx([5.0 + at, 3.0 + at])
+    with pytest.raises(ValueError, match="no centroid"):
+        MaskRegion(np.zeros((3, 3), bool)).centroid()

@@ -77,20 +77,9 @@ MATCH_MM = 0.05  # a touchdown is a measurement's when its intended midpoint is 
 
 def region_centroid(region: Region) -> tuple[float, float]:
     """The area centroid of a stored film region, in the region's frame (mm)."""
-    if isinstance(region, MaskRegion):
-        rows, cols = np.nonzero(region.mask)
-        if not len(rows):
-            raise ValueError("an empty film region has no centroid")
-        x, y = region.frame.to_mm(np.array([cols.mean(), rows.mean()]))
+    if isinstance(region, MaskRegion | PolygonRegion):
+        x, y = region.centroid()
         return float(x), float(y)
-    if isinstance(region, PolygonRegion):
-        v = region.vertices
-        x, y = v[:, 0], v[:, 1]
-        xn, yn = np.roll(x, -1), np.roll(y, -1)
-        cross = x * yn - xn * y
-        area = cross.sum() / 2
-        return float(((x + xn) * cross).sum() / (6 * area)), float(
-            ((y + yn) * cross).sum() / (6 * area))
     raise ValueError("a film region that is neither a mask nor a polygon has no centroid here")
 
 

@@ -155,6 +155,11 @@ class Queue:
             self._heartbeat(run, campaign, station, done=len(rows))
         return bool(rows)
 
+    def left(self, campaign: int) -> int:
+        """Slides of the campaign not done yet (pending, or claimed by a station)."""
+        return int(self._tx_rows(f"SELECT COUNT(*) FROM {SCHEMA}.slides WHERE campaign = %s "
+                                 "AND state != 'done'", (campaign,))[0][0])
+
     def _heartbeat(self, run: Execute, campaign: int, station: str, done: int) -> None:
         run(f"INSERT INTO {SCHEMA}.stations (campaign, name, heartbeat, slides_done) "
             "VALUES (%s, %s, now(), %s) ON CONFLICT (campaign, name) DO UPDATE SET "

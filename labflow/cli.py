@@ -96,6 +96,17 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_station(args: argparse.Namespace) -> int:
+    from labflow import station
+    from labflow.storage import is_postgresql, mask
+
+    if not is_postgresql(args.db):
+        raise UsageError(f"--db must be a postgresql:// URL, not {mask(args.db)!r}")
+    if args.time_scale is not None and not args.time_scale > 0:
+        raise UsageError("--time-scale must be positive")
+    return station.main(args)
+
+
 def _cmd_new_plugin(args: argparse.Namespace) -> int:
     from labflow import scaffold
 
@@ -179,6 +190,18 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("id", nargs="?", type=int, help="campaign id (default: the latest)")
     cp.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
     cp.set_defaults(func=_cmd_campaign, recipe=None)
+
+    p = sub.add_parser("station", help="run one station: measure a campaign's slides from the "
+                       "queue until none is left (docs/lab.md)")
+    p.add_argument("recipe", help="the campaign's recipe YAML file")
+    p.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
+    p.add_argument("--campaign", type=int, metavar="ID", help="campaign id (default: the latest)")
+    p.add_argument("--name", metavar="NAME", help="station name (default: host-pid)")
+    p.add_argument("--out", metavar="DIR", help="where the station's run directories go "
+                   "(default: the recipe's output.dir)")
+    p.add_argument("--time-scale", type=float, default=None, metavar="X",
+                   help="simulated seconds per wall second (simulated devices only)")
+    p.set_defaults(func=_cmd_station)
 
     from labflow.scaffold import KINDS as PLUGIN_KINDS  # stdlib only: keeps --help fast
 

@@ -69,12 +69,14 @@ class Engine:
         resume: bool = False,
         force: bool = False,
         progress: Progress | None = None,
+        shared: bool = False,
     ) -> None:
         self.graph = graph
         self.run_dir = Path(run_dir)
         self.clock = clock
         self.resume = resume
         self.force = force
+        self.shared = shared  # a run that stations share: one finished session is not the end
         self.progress = progress or Progress(enabled=False)
         self.control = RunControl(self.make_safe, self.progress)
         self.devices: dict[str, DeviceGuard] = {}
@@ -182,7 +184,8 @@ class Engine:
                     "or start a new run without --resume"
                 )
             # The same recipe has nothing left to do; a changed one, forced, may have.
-            if old == recipe.hash and self.store.last_outcome() == State.FINISHED.value:
+            if (old == recipe.hash and not self.shared
+                    and self.store.last_outcome() == State.FINISHED.value):
                 n = self.store.counts()["measurements"]
                 raise RunAlreadyFinished(
                     f"{self.run_dir}: this run already finished ({n} measurements); "

@@ -36,6 +36,7 @@ def _calibration(path: str, ctx: Any = None) -> Any:
 class CaptureParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     count: int = Field(1, ge=1, le=10000, description="frames to take, one batch (slide) each")
+    first: int = Field(0, ge=0, description="number of the first batch (a station's slide)")
 
 
 class CaptureStage:
@@ -47,8 +48,8 @@ class CaptureStage:
 
     Params = CaptureParams
 
-    def __init__(self, count: int = 1) -> None:
-        self.count = count
+    def __init__(self, count: int = 1, first: int = 0) -> None:
+        self.count, self.first = count, first
 
     def describe(self, graph: Any) -> str:
         return f"{self.count} frame(s) from the camera"
@@ -60,7 +61,7 @@ class CaptureStage:
         handler = ctx.devices.get("handler")
         for i in range(self.count):
             await ctx.checkpoint()
-            batch = str(i)
+            batch = str(self.first + i)
             meta = dict(await handler.present(batch)) if handler is not None else {}
             pixels = as_bgr8(await camera.capture(), "camera frame")
             image = Image(pixels, None, {**meta, "batch": batch})

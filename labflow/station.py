@@ -1,0 +1,142 @@
+"""``labflow station``: one station of a lab, measuring a campaign's slides from the queue.
+
+A station claims a slide, holds its lease with a renewal thread while it works, runs the
+campaign's recipe for that one slide and marks it done, until the queue is empty. The run for
+one slide is the campaign recipe limited in memory to that slide (the ``capture`` stage takes
+one frame, numbered as the slide), resumed in the shared store run ``campaign-ID``: the slide's
+batch is named after the slide, so a station that reclaims a slide continues it from the
+store and skips the poses already measured, as any ``--resume`` does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import socket
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+from labflow import clock as clocks
+from labflow import recipe as recipes
+from labflow.campaigns import Queue, run_name
+from labflow.engine import Engine, State, compile_recipe
+from labflow.errors import UsageError
+from labflow.runner import apply_store, write_summary
+
+log = logging.getLogger("labflow.station")
+
+LEASE_ENV = "LABFLOW_LEASE_S"  # the lease, in wall seconds (tests make it short)
+DEFAULT_LEASE_S = 60.0
+
+
+def station_seed(name: str) -> int:
+    """A station's own random stream, the same for a name on every start."""
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
+def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
+    """Limit the campaign recipe to ``slide``, in memory (the hash holds).
+
+    The capture stage takes one frame, batch ``slide``; a simulated lab generates the slide
+    that the campaign's slide number gives (seed + slide - 1, as a one-robot campaign's
+    sim-lab presents them in turn) and draws its faults from the station's own seed.
+    """
+    r = loaded.recipe
+    pipeline = [s.model_copy(update={"params": {**s.params, "count": 1, "first": slide}})
+                if s.stage == "capture" else s for s in r.pipeline]
+    devices = {}
+    for name, spec in r.devices.items():
+        if spec.plugin == "sim-lab":
+            params: dict[str, Any] = dict(spec.params)
+            params["seed"] = int(params.get("seed") or 0) + slide - 1
+            params["faults"] = {**params.get("faults", {}), "seed": station_seed(station)}
+            spec = spec.model_copy(update={"params": params})
+        devices[name] = spec
+    loaded.recipe = r.model_copy(update={"pipeline": pipeline, "devices": devices})
+
+
+class Lease:
+    """Renews a slide's lease from a thread of its own (its own connection) while it works."""
+
+    def __init__(self, url: str, campaign: int, slide: int, station: str, lease_s: float):
+        self.args = (campaign, slide, station, lease_s)
+        self.url, self.lost = url, False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._renew, daemon=True, name="lease")
+
+    def __enter__(self) -> Lease:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _renew(self) -> None:
+        queue = Queue(self.url)
+        try:
+            while not self._stop.wait(self.args[3] / 3):
+                if not queue.renew(*self.args):
+                    self.lost = True
+                    log.warning("slide %s: the lease passed to another station", self.args[1])
+                    return
+        finally:
+            queue.close()
+
+
+def main(args: argparse.Namespace) -> int:
+    from labflow import checks
+
+    loaded = checks.check_recipe(recipes.load_checked(args.recipe))
+    name = args.name or f"{socket.gethostname()}-{os.getpid()}"
+    lease_s = float(os.environ.get(LEASE_ENV, DEFAULT_LEASE_S))
+    queue = Queue(args.db)
+    try:
+        campaign = args.campaign if args.campaign is not None else queue.latest()
+        info = queue.campaign(campaign)
+        if info["recipe_hash"] != loaded.hash:
+            raise UsageError(f"{args.recipe} is not the recipe of campaign {campaign} "
+                             f"({info['name']}); start the station with that recipe")
+        while True:
+            slide = queue.claim(campaign, name, lease_s)
+            if slide is None:
+                if not queue.left(campaign):
+                    break
+                # Another station holds the last slides: wait, in case its lease runs out.
+                time.sleep(min(lease_s / 3, 5.0))
+                continue
+            with Lease(args.db, campaign, slide, name, lease_s) as lease:
+                state = run_slide(args, campaign, slide, name)
+            if state is not State.FINISHED:
+                print(f"station {name}: slide {slide} {state.value}; it goes back to the queue")
+                return 1
+            if lease.lost or not queue.finish(campaign, slide, name):
+                print(f"station {name}: slide {slide} passed to another station")
+                continue
+            print(f"station {name}: slide {slide} done")
+    finally:
+        queue.close()
+    print(f"station {name}: campaign {campaign} has no slide left")
+    return 0
+
+
+def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str) -> State:
+    """Run the campaign recipe for one slide into the shared store run; its final state."""
+    loaded = recipes.load_checked(args.recipe)
+    apply_store(loaded, args.db)
+    for_slide(loaded, slide, station)
+    spec = loaded.recipe.clock
+    scale = (args.time_scale or spec.time_scale) if spec.simulated else None
+    clock = clocks.make(spec.simulated, scale)
+    run_dir = Path(args.out or loaded.recipe.output.dir) / station / run_name(campaign)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    engine = Engine(compile_recipe(loaded), run_dir, clock, resume=True, shared=True)
+    outcome = clock.run(engine.run)
+    write_summary(run_dir, outcome.summary)
+    if outcome.error:
+        print(f"labflow: slide {slide}: {outcome.error}")
+    return outcome.state

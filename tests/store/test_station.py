@@ -1,0 +1,138 @@
+"""`labflow station` on a real PostgreSQL server: stations as subprocesses sharing one queue."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from labflow.testing.postgres import PASSWORD
+
+psycopg = pytest.importorskip("psycopg")
+
+from labflow.campaigns import Queue, run_name  # noqa: E402  (needs psycopg)
+from labflow.storage.postgresql import schema_name  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+SCALE = "1000000"
+
+
+@pytest.fixture
+def url(postgresql) -> str:
+    return postgresql.new_database()
+
+
+@pytest.fixture
+def recipe(small_slide_recipe, tmp_path) -> Path:
+    return small_slide_recipe("photoconductivity-campaign.yaml", tmp_path)
+
+
+def labflow(*args: str, **env: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "labflow", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **env})
+
+
+def station(recipe: Path, url: str, cid: int, name: str, out: Path, **env: str):
+    return labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name", name,
+                   "--out", out, "--time-scale", SCALE, **env)
+
+
+def submit(recipe: Path, url: str, slides: int) -> int:
+    done = subprocess.run([sys.executable, "-m", "labflow", "campaign", "submit", str(recipe),
+                           "--db", url, "--slides", str(slides)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout)
+
+
+def rows(url: str, cid: int, sql: str) -> list[tuple]:
+    with psycopg.connect(url) as conn:
+        conn.execute(f'SET search_path TO "{schema_name(run_name(cid))}"')
+        return conn.execute(sql).fetchall()
+
+
+def every_planned_pose_once(url: str, cid: int, slides: int) -> None:
+    planned = rows(url, cid, "SELECT batch, film, idx FROM targets WHERE status = 'planned'")
+    measured = rows(url, cid, "SELECT batch, film, idx FROM measurements")
+    assert len(measured) == len(set(measured))  # (the database refuses a twin anyway)
+    assert sorted(measured) == sorted(planned)
+    assert {b for b, _, _ in planned} == {str(n) for n in range(1, slides + 1)}
+
+
+def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
+    cid = submit(recipe, url, slides=3)
+    procs = [station(recipe, url, cid, f"robot-{n}", tmp_path / "runs") for n in (1, 2)]
+    results = [finish(p) for p in procs]
+    for rc, _out, err in results:
+        assert rc == 0, err
+    done = [line for _, out, _ in results for line in out.splitlines() if line.endswith("done")]
+    slides = sorted(int(line.split("slide ")[1].split()[0]) for line in done)
+    assert slides == [1, 2, 3], done  # every slide, each by exactly one station
+    queue = Queue(url)
+    status = queue.status(cid)
+    queue.close()
+    assert status["slides"] == {"pending": 0, "claimed": 0, "done": 3}
+    assert sum(s["slides_done"] for s in status["stations"].values()) == 3
+    every_planned_pose_once(url, cid, 3)
+    assert status["measurements"] == len(rows(url, cid, "SELECT id FROM measurements"))
+
+
+def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, recipe,
+                                                                         tmp_path):
+    cid = submit(recipe, url, slides=1)
+    lease = {"LABFLOW_LEASE_S": "2"}
+    # A slower clock for the first station, so that it is killed in the middle of the slide.
+    first = labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name", "killed",
+                    "--out", tmp_path / "runs", "--time-scale", "2000", **lease)
+    deadline = time.monotonic() + 120
+    table = f'"{schema_name(run_name(cid))}".measurements'
+    while time.monotonic() < deadline:
+        with psycopg.connect(url) as conn:
+            there = conn.execute("SELECT to_regclass(%s)", (table,)).fetchone()[0]
+            n = conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] if there else 0
+        if n >= 2:
+            break
+        assert first.poll() is None, first.communicate()[1]
+        time.sleep(0.1)
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=30)
+    kept = rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")
+    assert kept  # killed mid-slide, with poses measured
+    planned = rows(url, cid, "SELECT COUNT(*) FROM targets WHERE status = 'planned'")[0][0]
+    assert len(kept) < planned, "the station finished before it was killed"
+    second = station(recipe, url, cid, "rescuer", tmp_path / "runs", **lease)
+    rc, out, err = finish(second)
+    assert rc == 0, err
+    assert "slide 1 done" in out
+    every_planned_pose_once(url, cid, 1)
+    after = set(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements"))
+    assert set(kept) <= after  # what the killed station measured is kept, not rewritten
+    queue = Queue(url)
+    status = queue.status(cid)
+    queue.close()
+    assert status["slides"]["done"] == 1 and status["stations"]["rescuer"]["slides_done"] == 1
+
+
+def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, small_slide_recipe,
+                                                              tmp_path):
+    cid = submit(recipe, url, slides=1)
+    (tmp_path / "other").mkdir()
+    other = small_slide_recipe("photoconductivity-campaign.yaml", tmp_path / "other",
+                               {"slide_exchange_s: 30": "slide_exchange_s: 31"})
+    rc, out, err = finish(station(other, url, cid, "wrong", tmp_path / "runs"), timeout=120)
+    assert rc == 1 and len(err.strip().splitlines()) == 1, err
+    assert f"not the recipe of campaign {cid}" in err and PASSWORD not in err
+    queue = Queue(url)
+    assert queue.status(cid)["slides"]["pending"] == 1  # it claimed nothing
+    queue.close()

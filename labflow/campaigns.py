@@ -155,6 +155,18 @@ class Queue:
             self._heartbeat(run, campaign, station, done=len(rows))
         return bool(rows)
 
+    def record_session(self, campaign: int, session: int, slide: int, station: str) -> None:
+        """``station`` runs ``slide`` as ``session`` of the campaign's store run."""
+        with self._tx() as run:
+            run(f"INSERT INTO {SCHEMA}.sessions VALUES (%s, %s, %s, %s)",
+                (campaign, session, slide, station))
+
+    def session_stations(self, campaign: int) -> dict[int, str]:
+        """Each session of the campaign's store run and the station that ran it."""
+        return {int(session): station for session, station in self._tx_rows(
+            f"SELECT session, station FROM {SCHEMA}.sessions WHERE campaign = %s",
+            (campaign,))}
+
     def left(self, campaign: int) -> int:
         """Slides of the campaign not done yet (pending, or claimed by a station)."""
         return int(self._tx_rows(f"SELECT COUNT(*) FROM {SCHEMA}.slides WHERE campaign = %s "

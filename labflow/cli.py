@@ -61,6 +61,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from labflow.store import StoreError, open_existing
 
+    if args.campaign is not None:
+        return _export_campaign(args)
+    if args.dir is None:
+        raise UsageError("export needs a run directory, or --campaign ID with --db")
     try:
         store = open_existing(args.dir, args.db)
     except StoreError as exc:
@@ -71,6 +75,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
     finally:
         store.close()
+    print(f"{args.out}: {n} measurements")
+    return 0
+
+
+def _export_campaign(args: argparse.Namespace) -> int:
+    from labflow.station import export_campaign
+    from labflow.storage import is_postgresql, mask
+
+    if args.dir is not None or not args.db or not is_postgresql(args.db):
+        raise UsageError("export --campaign takes no run directory and needs --db with a "
+                         f"postgresql:// URL{f', not {mask(args.db)!r}' if args.db else ''}")
+    try:
+        n = export_campaign(args.db, args.campaign, args.out)
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
     print(f"{args.out}: {n} measurements")
     return 0
 
@@ -174,9 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("export", help="write a run's measurements as CSV")
-    p.add_argument("dir", help="run directory")
+    p.add_argument("dir", nargs="?", help="run directory")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
     p.add_argument("--db", metavar="URL", help="the PostgreSQL store the run is kept in")
+    p.add_argument("--campaign", type=int, metavar="ID", help="a campaign's measurements, "
+                   "with station and slide columns (instead of a run directory)")
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("campaign", help="a lab's campaign queue in PostgreSQL (docs/lab.md)")

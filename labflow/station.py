@@ -17,6 +17,8 @@ import socket
 import threading
 import time
 import zlib
+from collections.abc import Callable
+from contextlib import AsyncExitStack
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +90,19 @@ class Lease:
             queue.close()
 
 
+class StationEngine(Engine):
+    """The engine, telling the queue which station runs its store session before it measures."""
+
+    def __init__(self, *args: Any, on_session: Callable[[int], None], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.on_session = on_session
+
+    async def _start(self, stack: AsyncExitStack) -> None:
+        assert self.store.session is not None  # begun before the devices open
+        self.on_session(self.store.session)
+        await super()._start(stack)
+
+
 def main(args: argparse.Namespace) -> int:
     from labflow import checks
 
@@ -110,7 +125,7 @@ def main(args: argparse.Namespace) -> int:
                 time.sleep(min(lease_s / 3, 5.0))
                 continue
             with Lease(args.db, campaign, slide, name, lease_s) as lease:
-                state = run_slide(args, campaign, slide, name)
+                state = run_slide(args, campaign, slide, name, queue)
             if state is not State.FINISHED:
                 print(f"station {name}: slide {slide} {state.value}; it goes back to the queue")
                 return 1
@@ -124,7 +139,8 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str) -> State:
+def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str,
+              queue: Queue) -> State:
     """Run the campaign recipe for one slide into the shared store run; its final state."""
     loaded = recipes.load_checked(args.recipe)
     apply_store(loaded, args.db)
@@ -134,9 +150,46 @@ def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str)
     clock = clocks.make(spec.simulated, scale)
     run_dir = Path(args.out or loaded.recipe.output.dir) / station / run_name(campaign)
     run_dir.mkdir(parents=True, exist_ok=True)
-    engine = Engine(compile_recipe(loaded), run_dir, clock, resume=True, shared=True)
+    engine = StationEngine(compile_recipe(loaded), run_dir, clock, resume=True, shared=True,
+                           on_session=lambda n: queue.record_session(campaign, n, slide, station))
     outcome = clock.run(engine.run)
     write_summary(run_dir, outcome.summary)
     if outcome.error:
         print(f"labflow: slide {slide}: {outcome.error}")
     return outcome.state
+
+
+def export_campaign(url: str, campaign: int, out: str) -> int:
+    """The campaign's measurements as CSV, as ``labflow export`` writes a run, with the
+    ``station`` that measured each one and its ``slide`` first; returns how many."""
+    import csv
+    import tempfile
+
+    from labflow.store import open_existing
+
+    queue = Queue(url)
+    try:
+        queue.campaign(campaign)  # one line if there is no such campaign
+        stations = queue.session_stations(campaign)
+    finally:
+        queue.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / run_name(campaign)
+        run_dir.mkdir()
+        store = open_existing(run_dir, url)
+        try:
+            plain = Path(tmp) / "run.csv"
+            store.export_csv(plain)
+        finally:
+            store.close()
+        with open(plain, newline="") as src, open(out, "w", newline="") as dst:
+            rows = csv.reader(src)
+            header = next(rows)
+            batch, session = header.index("batch"), header.index("session")
+            w = csv.writer(dst)
+            w.writerow(["station", "slide", *header])
+            n = 0
+            for row in rows:
+                w.writerow([stations.get(int(row[session]), ""), row[batch], *row])
+                n += 1
+    return n

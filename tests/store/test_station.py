@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 import signal
 import subprocess
@@ -65,6 +66,15 @@ def every_planned_pose_once(url: str, cid: int, slides: int) -> None:
     assert {b for b, _, _ in planned} == {str(n) for n in range(1, slides + 1)}
 
 
+def export(url: str, cid: int, out: Path) -> list[dict[str, str]]:
+    done = subprocess.run([sys.executable, "-m", "labflow", "export", "--db", url, "--campaign",
+                           str(cid), "--out", str(out)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    with open(out, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
 def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
     out, err = proc.communicate(timeout=timeout)
     return proc.returncode, out, err
@@ -86,6 +96,12 @@ def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
     assert sum(s["slides_done"] for s in status["stations"].values()) == 3
     every_planned_pose_once(url, cid, 3)
     assert status["measurements"] == len(rows(url, cid, "SELECT id FROM measurements"))
+    exported = export(url, cid, tmp_path / "campaign.csv")
+    by_slide = {line.split("slide ")[1].split()[0]: line.split()[1].rstrip(":")
+                for line in done}  # "station NAME: slide N done"
+    assert len(exported) == status["measurements"]
+    assert {(r["slide"], r["station"]) for r in exported} == set(by_slide.items())
+    assert all(r["slide"] == r["batch"] for r in exported)
 
 
 def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, recipe,
@@ -122,6 +138,8 @@ def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, 
     status = queue.status(cid)
     queue.close()
     assert status["slides"]["done"] == 1 and status["stations"]["rescuer"]["slides_done"] == 1
+    stations = {r["station"] for r in export(url, cid, tmp_path / "campaign.csv")}
+    assert stations == {"killed", "rescuer"}  # each pose traced to the station that measured it
 
 
 def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, small_slide_recipe,
@@ -136,3 +154,13 @@ def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, small
     queue = Queue(url)
     assert queue.status(cid)["slides"]["pending"] == 1  # it claimed nothing
     queue.close()
+
+
+def test_exporting_a_campaign_that_does_not_exist_is_one_line(url, recipe, tmp_path):
+    cid = submit(recipe, url, slides=1)
+    done = subprocess.run([sys.executable, "-m", "labflow", "export", "--db", url, "--campaign",
+                           str(cid + 1), "--out", str(tmp_path / "x.csv")], capture_output=True,
+                          text=True, timeout=120)
+    err = done.stderr.strip()
+    assert done.returncode == 1 and len(err.splitlines()) == 1, err
+    assert f"campaign {cid + 1} does not exist" in err and PASSWORD not in err

@@ -92,6 +92,12 @@ class Queue:
             raise StoreError(f"no campaign has been submitted to {self.where}")
         return int(rows[0][0])
 
+    def latest_open(self) -> int:
+        """The newest campaign with a slide not done yet, else the newest campaign."""
+        rows = self._tx_rows(f"SELECT MAX(campaign) FROM {SCHEMA}.slides WHERE state != 'done'",
+                             ())
+        return int(rows[0][0]) if rows[0][0] is not None else self.latest()
+
     def status(self, campaign: int) -> dict[str, Any]:
         """Slides by state, measurements kept, and each station's slides and last heartbeat."""
         info = self.campaign(campaign)

@@ -125,7 +125,7 @@ def main(args: argparse.Namespace) -> int:
         progress=Progress(),
     )
     try:
-        outcome = clock.run(lambda: _run_with_signals(engine, interactive))
+        outcome = clock.run(lambda: run_with_signals(engine, interactive))
     except RunAlreadyFinished as done:
         print(f"labflow: {done}")
         return 0
@@ -138,7 +138,7 @@ def main(args: argparse.Namespace) -> int:
     return EXIT_STOPPED if outcome.state is State.STOPPED else 0
 
 
-async def _run_with_signals(engine: Engine, interactive: bool) -> Outcome:
+async def run_with_signals(engine: Engine, interactive: bool) -> Outcome:
     loop = asyncio.get_running_loop()
     presses = 0
 

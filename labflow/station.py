@@ -11,6 +11,7 @@ store and skips the poses already measured, as any ``--resume`` does.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 import os
 import socket
@@ -27,7 +28,7 @@ from labflow import recipe as recipes
 from labflow.campaigns import Queue, run_name
 from labflow.engine import Engine, State, compile_recipe
 from labflow.errors import UsageError
-from labflow.runner import apply_store, write_summary
+from labflow.runner import EXIT_STOPPED, apply_store, run_with_signals, write_summary
 
 log = logging.getLogger("labflow.station")
 
@@ -62,11 +63,13 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
 
 
 class Lease:
-    """Renews a slide's lease from a thread of its own (its own connection) while it works."""
+    """Renews a slide's lease from a thread of its own (its own connection) while it works;
+    if the slide passes to another station, calls ``on_lost`` (from that thread)."""
 
     def __init__(self, url: str, campaign: int, slide: int, station: str, lease_s: float):
         self.args = (campaign, slide, station, lease_s)
         self.url, self.lost = url, False
+        self.on_lost: Callable[[], object] = lambda: None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._renew, daemon=True, name="lease")
 
@@ -82,25 +85,48 @@ class Lease:
         queue = Queue(self.url)
         try:
             while not self._stop.wait(self.args[3] / 3):
-                if not queue.renew(*self.args):
+                try:
+                    mine = queue.renew(*self.args)
+                except Exception as exc:  # the database away a moment: try again next time
+                    log.warning("slide %s: cannot renew the lease: %s", self.args[1], exc)
+                    continue
+                if not mine:
                     self.lost = True
                     log.warning("slide %s: the lease passed to another station", self.args[1])
+                    self.on_lost()
                     return
         finally:
             queue.close()
 
 
 class StationEngine(Engine):
-    """The engine, telling the queue which station runs its store session before it measures."""
+    """The engine, telling the queue which station runs its store session before it measures,
+    and stopping (safely) from the lease's thread if the slide passes to another station."""
 
-    def __init__(self, *args: Any, on_session: Callable[[int], None], **kwargs: Any) -> None:
+    def __init__(self, *args: Any, on_session: Callable[[int], None], lease: Lease,
+                 **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.on_session = on_session
+        self.on_session, self.lease = on_session, lease
 
     async def _start(self, stack: AsyncExitStack) -> None:
         assert self.store.session is not None  # begun before the devices open
         self.on_session(self.store.session)
+        loop = asyncio.get_running_loop()
+        self.lease.on_lost = lambda: loop.call_soon_threadsafe(self.stop_now)
+        if self.lease.lost:
+            self.stop_now()
         await super()._start(stack)
+
+
+def lease_seconds() -> float:
+    text = os.environ.get(LEASE_ENV, str(DEFAULT_LEASE_S))
+    try:
+        lease_s = float(text)
+    except ValueError:
+        lease_s = 0.0
+    if not lease_s > 0:
+        raise UsageError(f"{LEASE_ENV} must be a positive number of seconds, not {text!r}")
+    return lease_s
 
 
 def main(args: argparse.Namespace) -> int:
@@ -108,10 +134,10 @@ def main(args: argparse.Namespace) -> int:
 
     loaded = checks.check_recipe(recipes.load_checked(args.recipe))
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
-    lease_s = float(os.environ.get(LEASE_ENV, DEFAULT_LEASE_S))
+    lease_s = lease_seconds()
     queue = Queue(args.db)
     try:
-        campaign = args.campaign if args.campaign is not None else queue.latest()
+        campaign = args.campaign if args.campaign is not None else queue.latest_open()
         info = queue.campaign(campaign)
         if info["recipe_hash"] != loaded.hash:
             raise UsageError(f"{args.recipe} is not the recipe of campaign {campaign} "
@@ -125,13 +151,16 @@ def main(args: argparse.Namespace) -> int:
                 time.sleep(min(lease_s / 3, 5.0))
                 continue
             with Lease(args.db, campaign, slide, name, lease_s) as lease:
-                state = run_slide(args, campaign, slide, name, queue)
-            if state is not State.FINISHED:
-                print(f"station {name}: slide {slide} {state.value}; it goes back to the queue")
-                return 1
-            if lease.lost or not queue.finish(campaign, slide, name):
+                state = run_slide(args, campaign, slide, name, queue, lease)
+            # Still ours? (A stop or failure may come before the renewal thread noticed.)
+            mine = not lease.lost and queue.renew(campaign, slide, name, lease_s)
+            if not mine or (state is State.FINISHED and not queue.finish(campaign, slide, name)):
                 print(f"station {name}: slide {slide} passed to another station")
                 continue
+            if state is not State.FINISHED:
+                print(f"station {name}: slide {slide} {state.value}; it goes back to the queue "
+                      "once its lease runs out")
+                return EXIT_STOPPED if state is State.STOPPED else 1
             print(f"station {name}: slide {slide} done")
     finally:
         queue.close()
@@ -140,7 +169,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str,
-              queue: Queue) -> State:
+              queue: Queue, lease: Lease) -> State:
     """Run the campaign recipe for one slide into the shared store run; its final state."""
     loaded = recipes.load_checked(args.recipe)
     apply_store(loaded, args.db)
@@ -151,8 +180,10 @@ def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str,
     run_dir = Path(args.out or loaded.recipe.output.dir) / station / run_name(campaign)
     run_dir.mkdir(parents=True, exist_ok=True)
     engine = StationEngine(compile_recipe(loaded), run_dir, clock, resume=True, shared=True,
-                           on_session=lambda n: queue.record_session(campaign, n, slide, station))
-    outcome = clock.run(engine.run)
+                           on_session=lambda n: queue.record_session(campaign, n, slide, station),
+                           lease=lease)
+    # SIGINT and SIGTERM stop at once, safely, as for `labflow run` without a terminal.
+    outcome = clock.run(lambda: run_with_signals(engine, False))
     write_summary(run_dir, outcome.summary)
     if outcome.error:
         print(f"labflow: slide {slide}: {outcome.error}")

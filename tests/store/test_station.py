@@ -75,6 +75,20 @@ def export(url: str, cid: int, out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+def wait_for_measurements(url: str, cid: int, proc: subprocess.Popen, n: int = 2) -> None:
+    """Until the station ``proc`` has committed ``n`` measurements of the campaign."""
+    table = f'"{schema_name(run_name(cid))}".measurements'
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        with psycopg.connect(url) as conn:
+            there = conn.execute("SELECT to_regclass(%s)", (table,)).fetchone()[0]
+            if there and conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] >= n:
+                return
+        assert proc.poll() is None, proc.communicate()[1]
+        time.sleep(0.1)
+    raise AssertionError(f"no {n} measurements within 120 s")
+
+
 def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
     out, err = proc.communicate(timeout=timeout)
     return proc.returncode, out, err
@@ -111,16 +125,7 @@ def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, 
     # A slower clock for the first station, so that it is killed in the middle of the slide.
     first = labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name", "killed",
                     "--out", tmp_path / "runs", "--time-scale", "2000", **lease)
-    deadline = time.monotonic() + 120
-    table = f'"{schema_name(run_name(cid))}".measurements'
-    while time.monotonic() < deadline:
-        with psycopg.connect(url) as conn:
-            there = conn.execute("SELECT to_regclass(%s)", (table,)).fetchone()[0]
-            n = conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] if there else 0
-        if n >= 2:
-            break
-        assert first.poll() is None, first.communicate()[1]
-        time.sleep(0.1)
+    wait_for_measurements(url, cid, first)
     first.send_signal(signal.SIGKILL)
     first.wait(timeout=30)
     kept = rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")
@@ -164,3 +169,25 @@ def test_exporting_a_campaign_that_does_not_exist_is_one_line(url, recipe, tmp_p
     err = done.stderr.strip()
     assert done.returncode == 1 and len(err.splitlines()) == 1, err
     assert f"campaign {cid + 1} does not exist" in err and PASSWORD not in err
+
+
+def test_a_station_that_lost_its_lease_stops_and_leaves_the_slide_to_its_new_holder(
+        url, recipe, tmp_path):
+    cid = submit(recipe, url, slides=1)
+    lease = {"LABFLOW_LEASE_S": "2"}
+    stalled = labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name",
+                      "stalled", "--out", tmp_path / "runs", "--time-scale", "2000", **lease)
+    wait_for_measurements(url, cid, stalled)
+    stalled.send_signal(signal.SIGSTOP)  # alive, but silent past its lease
+    try:
+        rc, out, err = finish(station(recipe, url, cid, "rescuer", tmp_path / "runs", **lease))
+        assert rc == 0 and "slide 1 done" in out, err
+        final = sorted(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements"))
+    finally:
+        stalled.send_signal(signal.SIGCONT)
+    rc, out, err = finish(stalled)
+    assert rc == 0, err
+    assert "slide 1 passed to another station" in out, out
+    every_planned_pose_once(url, cid, 1)
+    assert sorted(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")) \
+        == final  # the stalled station neither added nor rewrote a row once the slide was done

@@ -15,6 +15,7 @@ import asyncio
 import logging
 import os
 import socket
+import sys
 import threading
 import time
 import zlib
@@ -49,6 +50,9 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
     sim-lab presents them in turn) and draws its faults from the station's own seed.
     """
     r = loaded.recipe
+    if not any(s.stage == "capture" for s in r.pipeline):
+        raise UsageError(f"{loaded.source}: a station measures a campaign slide by slide, "
+                         "which needs a capture stage in the pipeline")
     pipeline = [s.model_copy(update={"params": {**s.params, "count": 1, "first": slide}})
                 if s.stage == "capture" else s for s in r.pipeline]
     devices = {}
@@ -135,6 +139,7 @@ def main(args: argparse.Namespace) -> int:
     loaded = checks.check_recipe(recipes.load_checked(args.recipe))
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
     lease_s = lease_seconds()
+    for_slide(loaded, 1, name)  # a recipe it cannot limit to a slide is refused before a claim
     queue = Queue(args.db)
     try:
         campaign = args.campaign if args.campaign is not None else queue.latest_open()
@@ -186,7 +191,7 @@ def run_slide(args: argparse.Namespace, campaign: int, slide: int, station: str,
     outcome = clock.run(lambda: run_with_signals(engine, False))
     write_summary(run_dir, outcome.summary)
     if outcome.error:
-        print(f"labflow: slide {slide}: {outcome.error}")
+        print(f"labflow: slide {slide}: {outcome.error}", file=sys.stderr)
     return outcome.state
 
 

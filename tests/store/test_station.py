@@ -191,3 +191,14 @@ def test_a_station_that_lost_its_lease_stops_and_leaves_the_slide_to_its_new_hol
     every_planned_pose_once(url, cid, 1)
     assert sorted(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")) \
         == final  # the stalled station neither added nor rewrote a row once the slide was done
+
+
+def test_a_recipe_without_slides_to_capture_is_refused_before_it_claims(url, tmp_path):
+    demo = ROOT / "recipes" / "demo.yaml"
+    cid = submit(demo, url, slides=1)
+    rc, out, err = finish(station(demo, url, cid, "demo", tmp_path / "runs"), timeout=120)
+    assert rc == 1 and len(err.strip().splitlines()) == 1, err
+    assert "needs a capture stage" in err
+    queue = Queue(url)
+    assert queue.status(cid)["slides"]["pending"] == 1
+    queue.close()

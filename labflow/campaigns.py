@@ -92,6 +92,12 @@ class Queue:
             raise StoreError(f"no campaign has been submitted to {self.where}")
         return int(rows[0][0])
 
+    def latest_open(self) -> int:
+        """The newest campaign with a slide not done yet, else the newest campaign."""
+        rows = self._tx_rows(f"SELECT MAX(campaign) FROM {SCHEMA}.slides WHERE state != 'done'",
+                             ())
+        return int(rows[0][0]) if rows[0][0] is not None else self.latest()
+
     def status(self, campaign: int) -> dict[str, Any]:
         """Slides by state, measurements kept, and each station's slides and last heartbeat."""
         info = self.campaign(campaign)
@@ -154,6 +160,23 @@ class Queue:
                        "AND state = 'claimed' RETURNING slide", (campaign, slide, station))
             self._heartbeat(run, campaign, station, done=len(rows))
         return bool(rows)
+
+    def record_session(self, campaign: int, session: int, slide: int, station: str) -> None:
+        """``station`` runs ``slide`` as ``session`` of the campaign's store run."""
+        with self._tx() as run:
+            run(f"INSERT INTO {SCHEMA}.sessions VALUES (%s, %s, %s, %s)",
+                (campaign, session, slide, station))
+
+    def session_stations(self, campaign: int) -> dict[int, str]:
+        """Each session of the campaign's store run and the station that ran it."""
+        return {int(session): station for session, station in self._tx_rows(
+            f"SELECT session, station FROM {SCHEMA}.sessions WHERE campaign = %s",
+            (campaign,))}
+
+    def left(self, campaign: int) -> int:
+        """Slides of the campaign not done yet (pending, or claimed by a station)."""
+        return int(self._tx_rows(f"SELECT COUNT(*) FROM {SCHEMA}.slides WHERE campaign = %s "
+                                 "AND state != 'done'", (campaign,))[0][0])
 
     def _heartbeat(self, run: Execute, campaign: int, station: str, done: int) -> None:
         run(f"INSERT INTO {SCHEMA}.stations (campaign, name, heartbeat, slides_done) "

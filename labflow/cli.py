@@ -61,6 +61,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from labflow.store import StoreError, open_existing
 
+    if args.campaign is not None:
+        return _export_campaign(args)
+    if args.dir is None:
+        raise UsageError("export needs a run directory, or --campaign ID with --db")
     try:
         store = open_existing(args.dir, args.db)
     except StoreError as exc:
@@ -71,6 +75,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
     finally:
         store.close()
+    print(f"{args.out}: {n} measurements")
+    return 0
+
+
+def _export_campaign(args: argparse.Namespace) -> int:
+    from labflow.station import export_campaign
+    from labflow.storage import is_postgresql, mask
+
+    if args.dir is not None or not args.db or not is_postgresql(args.db):
+        raise UsageError("export --campaign takes no run directory and needs --db with a "
+                         f"postgresql:// URL{f', not {mask(args.db)!r}' if args.db else ''}")
+    try:
+        n = export_campaign(args.db, args.campaign, args.out)
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
     print(f"{args.out}: {n} measurements")
     return 0
 
@@ -94,6 +113,17 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     finally:
         queue.close()
     return 0
+
+
+def _cmd_station(args: argparse.Namespace) -> int:
+    from labflow import station
+    from labflow.storage import is_postgresql, mask
+
+    if not is_postgresql(args.db):
+        raise UsageError(f"--db must be a postgresql:// URL, not {mask(args.db)!r}")
+    if args.time_scale is not None and not args.time_scale > 0:
+        raise UsageError("--time-scale must be positive")
+    return station.main(args)
 
 
 def _cmd_new_plugin(args: argparse.Namespace) -> int:
@@ -163,9 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("export", help="write a run's measurements as CSV")
-    p.add_argument("dir", help="run directory")
+    p.add_argument("dir", nargs="?", help="run directory")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write")
     p.add_argument("--db", metavar="URL", help="the PostgreSQL store the run is kept in")
+    p.add_argument("--campaign", type=int, metavar="ID", help="a campaign's measurements, "
+                   "with station and slide columns (instead of a run directory)")
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("campaign", help="a lab's campaign queue in PostgreSQL (docs/lab.md)")
@@ -179,6 +211,18 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("id", nargs="?", type=int, help="campaign id (default: the latest)")
     cp.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
     cp.set_defaults(func=_cmd_campaign, recipe=None)
+
+    p = sub.add_parser("station", help="run one station: measure a campaign's slides from the "
+                       "queue until none is left (docs/lab.md)")
+    p.add_argument("recipe", help="the campaign's recipe YAML file")
+    p.add_argument("--db", required=True, metavar="URL", help="the lab's postgresql:// store")
+    p.add_argument("--campaign", type=int, metavar="ID", help="campaign id (default: the latest)")
+    p.add_argument("--name", metavar="NAME", help="station name (default: host-pid)")
+    p.add_argument("--out", metavar="DIR", help="where the station's run directories go "
+                   "(default: the recipe's output.dir)")
+    p.add_argument("--time-scale", type=float, default=None, metavar="X",
+                   help="simulated seconds per wall second (simulated devices only)")
+    p.set_defaults(func=_cmd_station)
 
     from labflow.scaffold import KINDS as PLUGIN_KINDS  # stdlib only: keeps --help fast
 

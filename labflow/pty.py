@@ -27,6 +27,31 @@ from pathlib import Path
 _DELIVERY_S = 0.02  # the longest wait for written bytes to reach the reading side
 
 
+def open_raw() -> tuple[int, int, str]:
+    """A new pty: (master fd, non-blocking; slave fd, raw, kept open; the slave's path).
+
+    Raw mode passes bytes as they are (no echo, no CR/LF translation); holding the slave open
+    means a driver that closes and reopens the port never hangs the line up.
+    """
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    return master, slave, os.ttyname(slave)
+
+
+def readable(slave: int) -> int:
+    """Bytes readable at the slave (the driver's side), not yet read."""
+    raw = fcntl.ioctl(slave, termios.FIONREAD, b"\0\0\0\0")
+    return int(struct.unpack("i", raw)[0])
+
+
+def await_delivery(slave: int, target: int) -> None:
+    """Wait, in host time and briefly, until ``target`` bytes are readable at the slave."""
+    deadline = time.perf_counter() + _DELIVERY_S
+    while readable(slave) < target and time.perf_counter() < deadline:
+        time.sleep(20e-6)
+
+
 class LinePty:
     """``LinePty(on_line, link=None)``: ``open()`` on the loop, then ``port`` is the path to open.
 
@@ -44,10 +69,7 @@ class LinePty:
 
     def open(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # bytes as they are: no echo, no CR/LF translation
-        os.set_blocking(self._master, False)
-        self.port = os.ttyname(self._slave)
+        self._master, self._slave, self.port = open_raw()
         if self.link is not None:
             with contextlib.suppress(FileNotFoundError):
                 self.link.unlink()
@@ -72,20 +94,13 @@ class LinePty:
         if self._master < 0:
             return
         data = text.encode("ascii", "replace") + b"\n"
-        target = self._waiting() + len(data)
+        target = readable(self._slave) + len(data)
         while data:
             try:
                 data = data[os.write(self._master, data):]
             except BlockingIOError:  # a driver that does not read: what it misses is lost
                 return
-        deadline = time.perf_counter() + _DELIVERY_S
-        while self._waiting() < target and time.perf_counter() < deadline:
-            time.sleep(20e-6)
-
-    def _waiting(self) -> int:
-        """Bytes readable at the driver's side, not yet read."""
-        raw = fcntl.ioctl(self._slave, termios.FIONREAD, b"\0\0\0\0")
-        return int(struct.unpack("i", raw)[0])
+        await_delivery(self._slave, target)
 
     def _read(self) -> None:
         try:

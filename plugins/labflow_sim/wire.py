@@ -15,22 +15,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
-import fcntl
 import math
 import os
-import struct
-import termios
-import time
-import tty
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
+from labflow.pty import await_delivery, open_raw, readable
 from labflow_sim.faults import Fault, FaultPlan, forever
 
 _MAX_PENDING = 1 << 16  # bytes kept for a host that is not reading; older ones are lost
 _TERMINATORS = b"\r\n"
-_DELIVERY_S = 0.02  # longest wait for the kernel to hand written bytes to the slave
 
 
 class PtyPort:
@@ -80,11 +75,8 @@ class PtyPort:
 
     def open(self) -> None:
         self._loop = asyncio.get_running_loop()
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        self._master, self._slave = master, slave
-        self.pts = os.ttyname(slave)
+        master, self._slave, self.pts = open_raw()
+        self._master = master
         tmp = self.link.with_name(self.link.name + ".new")
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -189,7 +181,7 @@ class PtyPort:
     def _flush(self) -> None:
         assert self._loop is not None
         while self._pending and self._master >= 0:
-            queued = self._queued()
+            queued = readable(self._slave)
             try:
                 n = os.write(self._master, self._pending)
             except BlockingIOError:
@@ -202,20 +194,10 @@ class PtyPort:
                 return
             del self._pending[:n]
             if self.sync_delivery:
-                self._await_delivery(queued + n)
+                await_delivery(self._slave, queued + n)
         if self._writing and self._master >= 0:
             self._loop.remove_writer(self._master)
         self._writing = False
-
-    def _queued(self) -> int:
-        """Bytes waiting at the slave for the host to read."""
-        raw = fcntl.ioctl(self._slave, termios.FIONREAD, b"\0\0\0\0")
-        return struct.unpack("i", raw)[0]
-
-    def _await_delivery(self, target: int) -> None:
-        deadline = time.perf_counter() + _DELIVERY_S
-        while self._queued() < target and time.perf_counter() < deadline:
-            time.sleep(20e-6)
 
     # -- faults that act on the whole port --
 

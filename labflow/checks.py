@@ -1,7 +1,8 @@
 """Checking a loaded recipe against the installed plugins, before anything opens.
 
-:func:`labflow.recipe.check` validates names and each plugin's own ``Params``. What it cannot
-see without knowing how plugins refer to each other is checked here:
+:func:`labflow.recipe.check` validates names and each plugin's own ``Params``, then calls
+:func:`check_recipe` here for what it cannot see without knowing how plugins refer to each
+other:
 
 - a param that names another plugin (a stage's ``predictor``, ``planner``, ``segmenter``...),
   declared by the stage itself with :class:`PluginRef` on its ``Params`` field::
@@ -20,7 +21,6 @@ known name is close, a "did you mean".
 from __future__ import annotations
 
 import typing
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, TypeGuard
 
@@ -29,7 +29,7 @@ from pydantic import BaseModel
 from labflow.plugins import KINDS, Registry, UnknownPluginError, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import DeclaresAddresses
-from labflow.recipe import ADDRESS_REF, LoadedRecipe, address_hint
+from labflow.recipe import ADDRESS_REF, LoadedRecipe, address_hint, plugins_used, string_leaves
 from labflow.schema import PLUGIN_KIND_KEY
 
 Path = tuple[str | int, ...]
@@ -55,7 +55,7 @@ class PluginRef:
 def check_recipe(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecipe:
     """Raise the first plugin reference or address reference that does not resolve."""
     registry = registry or get_registry()
-    for kind, name, params, path in _plugins_used(loaded):
+    for kind, name, params, path in plugins_used(loaded):
         params_model = plugin_params_model(registry.get(kind, name))
         if params_model is not None:
             _check_plugin_refs(loaded, registry, params_model, params, (*path, "params"))
@@ -71,21 +71,6 @@ def address_keys(factory: Any) -> tuple[str, ...] | None:
 # --- plugin names in params -------------------------------------------------------------------
 
 
-def _plugins_used(loaded: LoadedRecipe) -> Iterator[tuple[str, str, dict, Path]]:
-    """(kind, name, params, path) of every plugin the recipe names, in recipe order."""
-    r = loaded.recipe
-    for name, dev in r.devices.items():
-        yield "device", dev.plugin, dev.params, ("devices", name)
-    if r.effector:
-        yield "end_effector", r.effector.plugin, r.effector.params, ("effector",)
-    for i, stage in enumerate(r.pipeline):
-        yield "stage", stage.stage, stage.params, ("pipeline", i)
-    for i, sink in enumerate(r.stream.sinks):
-        yield "sink", sink.plugin, sink.params, ("stream", "sinks", i)
-    for i, spec in enumerate(r.analysis):
-        yield "analyser", spec.plugin, spec.params, ("analysis", i)
-
-
 def _check_plugin_refs(
     loaded: LoadedRecipe, registry: Registry, model: type[BaseModel], params: Any, path: Path
 ) -> None:
@@ -99,7 +84,7 @@ def _check_plugin_refs(
         value, here = params[key], (*path, key)
         ref = next((m for m in info.metadata if isinstance(m, PluginRef)), None)
         if ref is not None:
-            for name, at in _leaves(value, here):
+            for name, at in string_leaves(value, here):
                 try:
                     registry.get(ref.kind, name)
                 except UnknownPluginError as exc:
@@ -130,7 +115,7 @@ def _is_model(value: Any) -> TypeGuard[type[BaseModel]]:
 def _check_address_refs(loaded: LoadedRecipe, registry: Registry) -> None:
     devices = loaded.recipe.devices
     for name, dev in devices.items():
-        for text, at in _leaves(dev.params, ("devices", name, "params")):
+        for text, at in string_leaves(dev.params, ("devices", name, "params")):
             for match in ADDRESS_REF.finditer(text):
                 device, key = match.groups()
                 if device not in devices:
@@ -145,15 +130,3 @@ def _check_address_refs(loaded: LoadedRecipe, registry: Registry) -> None:
                         at, f"'{ref}': device '{device}' ({plugin}) has no address '{key}' "
                         f"({address_hint(key, keys)})"
                     )
-
-
-def _leaves(value: Any, path: Path) -> Iterator[tuple[str, Path]]:
-    """Every string in nested params, with its path."""
-    if isinstance(value, str):
-        yield value, path
-    elif isinstance(value, dict):
-        for k, v in value.items():
-            yield from _leaves(v, (*path, k))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _leaves(v, (*path, i))

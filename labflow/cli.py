@@ -32,11 +32,9 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from labflow import checks, recipe
+    from labflow import recipe
 
-    loaded = recipe.load_checked(args.recipe)
-    checks.check_recipe(loaded)
-    r = loaded.recipe
+    r = recipe.load_checked(args.recipe).recipe
     print(f"{args.recipe}: ok ({len(r.pipeline)} stages, {len(r.devices)} devices)")
     return 0
 
@@ -49,12 +47,8 @@ def _cmd_schema(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from labflow import checks, recipe, runner, userfiles
+    from labflow import runner
 
-    # Everything that can be known before a device opens is checked before one does.
-    loaded = checks.check_recipe(recipe.load_checked(args.recipe))
-    if not args.dry_run and not args.resume:
-        userfiles.output_dir(args.out or loaded.recipe.output.dir, "run directory")
     return runner.main(args)
 
 
@@ -95,14 +89,13 @@ def _export_campaign(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from labflow import checks, recipe
+    from labflow import recipe
     from labflow.campaigns import Queue
     from labflow.storage import is_postgresql, mask
 
     if not is_postgresql(args.db):
         raise UsageError(f"--db must be a postgresql:// URL, not {mask(args.db)!r}")
-    loaded = checks.check_recipe(recipe.load_checked(args.recipe)) if args.action == "submit" \
-        else None
+    loaded = recipe.load_checked(args.recipe) if args.action == "submit" else None
     queue = Queue(args.db)
     try:
         if loaded is not None:

@@ -12,7 +12,7 @@ import hashlib
 import re
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -383,24 +383,47 @@ def _check_plugin(
             ) from None
 
 
-def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecipe:
-    """Check plugin names, plugin params and cross-references; raise the first problem."""
-    registry = registry or get_registry()
+def plugins_used(loaded: LoadedRecipe) -> Iterator[tuple[str, str, dict, tuple]]:
+    """(kind, name, params, path) of every plugin the recipe names, in recipe order."""
     r = loaded.recipe
     for name, dev in r.devices.items():
-        _check_plugin(loaded, registry, "device", dev.plugin, dev.params, ("devices", name))
+        yield "device", dev.plugin, dev.params, ("devices", name)
+    if r.effector:
+        yield "end_effector", r.effector.plugin, r.effector.params, ("effector",)
+    for i, stage in enumerate(r.pipeline):
+        yield "stage", stage.stage, stage.params, ("pipeline", i)
+    for i, sink in enumerate(r.stream.sinks):
+        yield "sink", sink.plugin, sink.params, ("stream", "sinks", i)
+    for i, spec in enumerate(r.analysis):
+        yield "analyser", spec.plugin, spec.params, ("analysis", i)
+
+
+def string_leaves(value: Any, path: tuple = ()) -> Iterator[tuple[str, tuple]]:
+    """Every string in nested params, with its path."""
+    if isinstance(value, str):
+        yield value, path
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from string_leaves(v, (*path, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from string_leaves(v, (*path, i))
+
+
+def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecipe:
+    """Check plugin names, plugin params and cross-references; raise the first problem.
+
+    Everything that can be known before a device opens is checked here, so ``labflow check``,
+    ``labflow run`` and every other caller refuse the same recipes.
+    """
+    registry = registry or get_registry()
+    r = loaded.recipe
+    for kind, name, params, path in plugins_used(loaded):
+        _check_plugin(loaded, registry, kind, name, params, path)
     users: list[tuple[tuple, dict[str, str]]] = []
     if r.effector:
-        eff = r.effector
-        _check_plugin(loaded, registry, "end_effector", eff.plugin, eff.params, ("effector",))
-        users.append((("effector",), eff.devices))
-    for i, stage in enumerate(r.pipeline):
-        _check_plugin(loaded, registry, "stage", stage.stage, stage.params, ("pipeline", i))
-        users.append((("pipeline", i), stage.devices))
-    for i, sink in enumerate(r.stream.sinks):
-        _check_plugin(loaded, registry, "sink", sink.plugin, sink.params, ("stream", "sinks", i))
-    for i, spec in enumerate(r.analysis):
-        _check_plugin(loaded, registry, "analyser", spec.plugin, spec.params, ("analysis", i))
+        users.append((("effector",), r.effector.devices))
+    users += [(("pipeline", i), stage.devices) for i, stage in enumerate(r.pipeline)]
     for path, devices in users:
         for role, device in devices.items():
             if device not in r.devices:
@@ -424,18 +447,16 @@ def check(loaded: LoadedRecipe, registry: Registry | None = None) -> LoadedRecip
             raise loaded.error(("pipeline", i), f"two stages are labelled '{label}'; name one")
     for problem in role_problems(loaded, registry):  # each role's device can do its part
         raise problem
-    return loaded
+    # Plugin names inside params, ${device.key} against declared keys (labflow.checks, which
+    # builds on this module: hence the import here).
+    from labflow.checks import check_recipe
+
+    return check_recipe(loaded, registry)
 
 
 def _address_refs(value: Any) -> list[str]:
     """Device names referenced as ``${device.key}`` anywhere in ``value``."""
-    if isinstance(value, dict):
-        return [r for v in value.values() for r in _address_refs(v)]
-    if isinstance(value, list):
-        return [r for v in value for r in _address_refs(v)]
-    if isinstance(value, str):
-        return [device for device, _key in ADDRESS_REF.findall(value)]
-    return []
+    return [device for text, _ in string_leaves(value) for device, _ in ADDRESS_REF.findall(text)]
 
 
 def load_checked(path: str | Path, registry: Registry | None = None) -> LoadedRecipe:

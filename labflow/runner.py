@@ -22,6 +22,7 @@ from typing import Any
 
 from labflow import clock as clocks
 from labflow import recipe as recipes
+from labflow import userfiles
 from labflow.engine import Engine, Outcome, State, compile_recipe
 from labflow.errors import RunAlreadyFinished, UsageError
 from labflow.progress import Progress
@@ -105,6 +106,8 @@ def main(args: argparse.Namespace) -> int:
     # A real clock has no time scale (the recipe's default one is for simulated runs).
     clock = clocks.make(spec.simulated, (args.time_scale or spec.time_scale) if spec.simulated
                         else None)
+    if not args.resume:  # a folder that cannot be made is one line, before anything opens
+        userfiles.output_dir(args.out or loaded.recipe.output.dir, "run directory")
     if args.resume:
         run_dir = Path(args.resume)
         if not run_dir.is_dir():

@@ -134,9 +134,7 @@ def lease_seconds() -> float:
 
 
 def main(args: argparse.Namespace) -> int:
-    from labflow import checks
-
-    loaded = checks.check_recipe(recipes.load_checked(args.recipe))
+    loaded = recipes.load_checked(args.recipe)
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
     lease_s = lease_seconds()
     for_slide(loaded, 1, name)  # a recipe it cannot limit to a slide is refused before a claim

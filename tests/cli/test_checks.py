@@ -141,15 +141,15 @@ pipeline:
 
 def test_a_third_party_stage_marks_its_own_fields():
     registry = Registry(make_manager(extra=[ThirdParty()]))
-    loaded = recipes.check(recipes.parse(ROUTE, "route.yaml"), registry)
+    # recipe.check runs labflow.checks too, so every caller refuses what `check` refuses.
     with pytest.raises(RecipeError) as info:
-        checks.check_recipe(loaded, registry)
+        recipes.check(recipes.parse(ROUTE, "route.yaml"), registry)
     assert str(info.value) == (
         f"route.yaml:{line_of(ROUTE, 'genetc')}: pipeline[0].params.steps[1].planner: "
         "unknown planner 'genetc' (did you mean 'genetic'?)"
     )
-    fixed = recipes.check(recipes.parse(ROUTE.replace("genetc", "genetic")), registry)
-    assert checks.check_recipe(fixed, registry) is fixed
+    fixed = recipes.parse(ROUTE.replace("genetc", "genetic"))
+    assert recipes.check(fixed, registry) is fixed
 
 
 def test_a_marker_must_name_a_plugin_kind():

@@ -17,7 +17,9 @@ takes no time but is an exchange all the same. Each presented slide's truth is w
 ``<truth>/slides/<batch>/``.
 
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
-``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only) and ``truth``
+``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only: the imaging
+station's), ``bed_camera`` (``sim://bed-camera``: the same camera over the bed, which sees a
+loaded slide where its exchange put it, ``labflow_sim.bedcamera``) and ``truth``
 (the truth directory, with ``events.jsonl``). Tests and benchmarks reach the physics through
 ``lab.slide``, ``lab.truth``, ``lab.gantry`` and the simulators themselves.
 """
@@ -65,6 +67,11 @@ def _same_pose(intended: Any, pose: Any) -> bool:
             and abs(intended.theta_deg - pose.theta_deg) < 1e-3)
 
 
+def _free_address(base: str) -> str:
+    """``base``, or ``base/2``, ``base/3``... when labs open in this process hold it."""
+    return next(a for a in (base, *(f"{base}/{i}" for i in range(2, 99))) if a not in _CAMERAS)
+
+
 def camera_at(address: str) -> Any:
     """The ``SimCamera`` an open lab serves at ``address``."""
     try:
@@ -81,7 +88,8 @@ class SimLab:
     # the bed to take the last one, so the two must not share the device's lock.
     separately_guarded = ("present", "load")
     # The keys of ``addresses`` once open, for `labflow check` to resolve ``${lab.key}``.
-    address_keys = ("marlin", "keithley", "leds", "profilometer", "camera", "truth")
+    address_keys = ("marlin", "keithley", "leds", "profilometer", "camera", "bed_camera",
+                    "truth")
 
     def __init__(self, config: SimConfig | None = None, truth_dir: str | Path | None = None,
                  truth_maps: bool = True, truth_camera: bool = False,
@@ -106,6 +114,7 @@ class SimLab:
     # -- life cycle --
 
     async def open(self) -> None:
+        from labflow_sim.bedcamera import BedCamera
         from labflow_sim.render import SimCamera
         from labflow_sim.slide import Slide
 
@@ -117,6 +126,9 @@ class SimLab:
         self.slide = await asyncio.to_thread(Slide.generate, cfg.slide)
         seed = self.slide.config.seed
         self.camera = SimCamera(self.slide, cfg.camera, cfg.resolve_look(seed))
+        # The bed's camera: the same model and mount over the bed, its own frame stream.
+        self.bed_camera = BedCamera(self.slide, cfg.camera, cfg.resolve_look(seed),
+                                    seed=seed + 0xBED)
         await asyncio.to_thread(dump_truth, self.slide, truth_dir,
                                 self.camera if self.truth_camera else None, self.truth_maps)
         self.truth = TruthLog(truth_dir / "events.jsonl")
@@ -154,15 +166,17 @@ class SimLab:
         self.leds.start()
         self.gauge.start()
         self.faults.start()
-        camera = next(a for a in ("sim://camera", *(f"sim://camera/{i}" for i in range(2, 99)))
-                      if a not in _CAMERAS)
+        camera = _free_address("sim://camera")
         _CAMERAS[camera] = self.camera
+        bed_camera = _free_address("sim://bed-camera")
+        _CAMERAS[bed_camera] = self.bed_camera
         self.addresses = {
             "marlin": str(marlin_port.link),
             "keithley": self.keithley.resource,
             "leds": str(leds_port.link),
             "profilometer": str(gauge_port.link),
             "camera": camera,
+            "bed_camera": bed_camera,
             "truth": str(truth_dir),
         }
         self._open = True
@@ -219,6 +233,7 @@ class SimLab:
                                 "rotation_deg": exchange.rotation_deg,
                                 "center_mm": list(exchange.center)})
         self._write_bench(self._truth_dir)
+        self.bed_camera.put(slide, exchange, self.config.resolve_look(slide.config.seed))
         if slide is not self.slide:
             await clock.get().sleep(self.slide_exchange_s)
             slide.log = self.truth
@@ -296,7 +311,8 @@ class SimLab:
         for port in self.ports.values():
             port.close()
         await self.keithley.stop()
-        _CAMERAS.pop(self.addresses.get("camera", ""), None)
+        for key in ("camera", "bed_camera"):
+            _CAMERAS.pop(self.addresses.get(key, ""), None)
         if self in _OPEN:
             _OPEN.remove(self)
         self._flush(len(self._pending))  # touchdowns no measurement claimed

@@ -165,6 +165,14 @@ class Exchange:
         c, s = math.cos(t), math.sin(t)
         return Pose(cx + c * u + s * v, cy - s * u + c * v, pose.theta_deg - self.rotation_deg)
 
+    def to_slide_xy(self, xy: np.ndarray) -> np.ndarray:
+        """Bed points (..., 2) -> where they are on the slide as it was imaged."""
+        t = math.radians(self.rotation_deg)
+        c, s = math.cos(t), math.sin(t)
+        p = np.asarray(xy, float) - np.array([self.dx, self.dy]) - self.center
+        u, v = p[..., 0], p[..., 1]
+        return np.stack([c * u + s * v, -s * u + c * v], axis=-1) + self.center
+
     def to_bed(self, xy: np.ndarray) -> np.ndarray:
         """Points on the slide as imaged, where they are on the bed (robot frame)."""
         t = math.radians(self.rotation_deg)

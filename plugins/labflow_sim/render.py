@@ -210,6 +210,10 @@ class SimCamera:
         xy = np.asarray(xy, float)
         return self.model.robot_to_pixel(xy, self.slide.surface.z(xy[..., 0], xy[..., 1]))
 
+    def _sample_points(self) -> np.ndarray:
+        """(H, W, 2) where on the slide (as imaged) each pixel looks."""
+        return self.surface_map()
+
     def scene(self, look: Look | None = None) -> np.ndarray:
         """The noiseless, unlit scene in the image (H, W, 3 display RGB, float32)."""
         import cv2
@@ -218,8 +222,7 @@ class SimCamera:
         key = hash(look.model_dump_json())
         if key not in self._appearance:
             self._appearance = {key: slide_appearance(self.slide, look)}
-        xy = self.surface_map()
-        px = self.slide.maps.frame.to_px(xy).astype(np.float32)
+        px = self.slide.maps.frame.to_px(self._sample_points()).astype(np.float32)
         bed = tuple(float(v) for v in look.background_rgb)
         return cv2.remap(self._appearance[key], px[..., 0], px[..., 1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=bed)

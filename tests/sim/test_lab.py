@@ -43,7 +43,9 @@ def test_the_sim_lab_device_opens_every_simulator_and_lends_its_addresses():
             await lab.close()
 
     addresses, params, shape, truth, seed = SimClock(1e5).run(main)
-    assert set(addresses) == {"marlin", "keithley", "leds", "profilometer", "camera", "truth"}
+    assert set(addresses) == {"marlin", "keithley", "leds", "profilometer", "camera",
+                              "bed_camera", "truth"}
+    assert addresses["bed_camera"] == "sim://bed-camera"
     assert params["port"] == addresses["marlin"] and params["resource"].startswith(
         "TCPIP::127.0.0.1::") and params["resource"].endswith("::SOCKET")
     assert addresses["camera"] == "sim://camera" and shape == (120, 160, 3)

@@ -95,6 +95,17 @@ class Store:
         rows = self._rows("SELECT value FROM meta WHERE key = ?", (key,))
         return json.loads(rows[0][0]) if rows else default
 
+    def record_slide(self, key: str, batch: str, data: dict[str, Any]) -> None:
+        """Keep what a stage found about one slide (its registration on the bed, say);
+        ``summary.json`` lists these as ``{key: {batch: data}}``."""
+        records = self.slide_records()
+        records.setdefault(key, {})[batch] = data
+        self.set_meta(slide_records=records)
+
+    def slide_records(self) -> dict[str, dict[str, Any]]:
+        """Every per-slide record kept with :meth:`record_slide`, by key and then batch."""
+        return dict(self.meta("slide_records", {}))
+
     def save_schema(self, schema: MeasurementSchema) -> None:
         self.set_meta(
             schema={

@@ -21,6 +21,9 @@ devices:
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}
+  bed_camera:
+    plugin: sim-camera
+    params: {address: "${lab.bed_camera}"}
   motion:
     plugin: marlin
     params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
@@ -47,6 +50,7 @@ pipeline:
   - {stage: predict_poses, params: {k: 3}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
   - {stage: load_slide, devices: {handler: lab}}
+  - {stage: register, devices: {camera: bed_camera}, params: {calibration: simulated-bench}}
   - {stage: measure}
 stream:
   sinks:

@@ -17,6 +17,9 @@ devices:
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}
+  bed_camera:
+    plugin: sim-camera
+    params: {address: "${lab.bed_camera}"}
   motion:
     plugin: marlin
     params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
@@ -42,6 +45,7 @@ pipeline:
   - {stage: segment}
   - {stage: predict_poses, params: {k: 3}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
+  - {stage: register, devices: {camera: bed_camera}, params: {calibration: simulated-bench}}
   - {stage: measure}
 stream:
   sinks:

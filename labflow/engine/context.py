@@ -80,6 +80,10 @@ class EngineContext:
     def add_total(self, n: int) -> None:
         self._engine.progress.set_total(self._engine.progress.total + n)
 
+    def record_slide(self, key: str, batch: str, data: dict[str, Any]) -> None:
+        """Keep a per-slide result in the store; ``summary.json`` lists it under ``key``."""
+        self._engine.store.record_slide(key, batch, data)
+
     async def record(self, batch: str, m: Measurement) -> None:
         """Commit a measurement durably, then tell hooks and sinks."""
         await self._engine.record(batch, m)

@@ -352,6 +352,7 @@ class Engine:
             "simulated": self.clock.simulated,
             "time_scale": self.clock.time_scale,
             "reasons": self.store.reasons(),
+            **self.store.slide_records(),  # e.g. each slide's registration on the bed
         }
         if error:
             summary["error"] = error

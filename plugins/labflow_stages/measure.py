@@ -2,9 +2,11 @@
 
 Before touchdown each pose is checked with the core contact check against its film's region
 and the contacts already accepted on that film; a pose that fails is never touched and is
-stored as skipped with its reason. Targets with a committed measurement (a resumed run) are
-skipped without moving. :class:`~labflow.protocols.Unplaced` items (contacts asked for that no
-pose fitted) are kept with the batch's targets, so ``summary.json`` counts them.
+stored as skipped with its reason; so is every pose of a plan that carries a ``refusal`` (a
+slide that could not be registered on the bed). Targets with a committed measurement (a
+resumed run) are skipped without moving. :class:`~labflow.protocols.Unplaced` items (contacts
+asked for that no pose fitted) are kept with the batch's targets, so ``summary.json`` counts
+them.
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ class MeasureStage:
         for target in targets:
             film = films.get((plan.batch, target.film))
             # Judged for every target, done or not, so a resumed run accepts the same poses.
-            refusal = _refusal(target, film, accepted, rules)
+            refusal = plan.refusal or _refusal(target, film, accepted, rules)
             if (target.film, target.index) in done:
                 continue
             await ctx.checkpoint()

@@ -4,7 +4,8 @@ Modules: ``calibration`` (intrinsics, homography, saved files), ``mesh`` (the re
 correction), ``pairs`` (taught point pairs), ``rectify`` (pixel maps, rectified images),
 ``segment`` (the classical segmenter), ``films`` (films, regions and crops in mm), ``layout``
 (films to the recipe's drop positions), ``pipeline`` (image to named films), ``camera``
-(OpenCV cameras), ``stages`` (capture, rectify, segment), ``cli`` and ``bench``.
+(OpenCV cameras), ``registration`` (a slide's motion onto the bed), ``stages`` (capture,
+rectify, segment, register), ``cli`` and ``bench``.
 
 Segmenters are a plugin kind: ``factory(**params)`` returns a ``labflow.protocols.Segmenter``,
 ``find(image: BGR uint8 array, px_per_mm: float) -> labflow.segmentation.Segmentation``
@@ -34,9 +35,10 @@ def labflow_register_devices() -> dict:
 
 @hookimpl
 def labflow_register_stages() -> dict:
-    from labflow_vision.stages import CaptureStage, RectifyStage, SegmentStage
+    from labflow_vision.stages import CaptureStage, RectifyStage, RegisterStage, SegmentStage
 
-    return {"capture": CaptureStage, "rectify": RectifyStage, "segment": SegmentStage}
+    return {"capture": CaptureStage, "rectify": RectifyStage, "segment": SegmentStage,
+            "register": RegisterStage}
 
 
 @hookimpl

@@ -55,6 +55,13 @@ def _outline_mm(soft: SoftMask, pixel_map: PixelMap) -> np.ndarray:
     return pixel_map.to_mm(pts + [soft.x0, soft.y0])
 
 
+def mask_centroid(soft: SoftMask, pixel_map: PixelMap) -> np.ndarray:
+    """The film's area centroid in mm (x, y)."""
+    # The mapping is affine to within microns across one film, so the area centroid maps too.
+    rows, cols = np.nonzero(soft.mask)
+    return pixel_map.to_mm(np.array([cols.mean() + soft.x0, rows.mean() + soft.y0]))
+
+
 def film_from(soft: SoftMask, pixel_map: PixelMap, film_id: str, image_shape: tuple[int, ...],
               *, crop_px: int = CROP_PX, crop_mm_per_px: float = CROP_MM_PER_PX,
               region_mm_per_px: float | None = None) -> Film | None:
@@ -63,9 +70,7 @@ def film_from(soft: SoftMask, pixel_map: PixelMap, film_id: str, image_shape: tu
     The region is the crop itself (trimmed to the film) unless ``region_mm_per_px`` asks for
     a finer grid, or the film is too large for the crop: then the film is resampled whole.
     """
-    # The mapping is affine to within microns across one film, so the area centroid maps too.
-    rows, cols = np.nonzero(soft.mask)
-    centroid = pixel_map.to_mm(np.array([cols.mean() + soft.x0, rows.mean() + soft.y0]))
+    centroid = mask_centroid(soft, pixel_map)
     half = 0.5 * (crop_px - 1) * crop_mm_per_px
     cframe = PixelFrame((float(centroid[0] - half), float(centroid[1] - half)), crop_mm_per_px)
     crop = resample(soft, pixel_map, cframe, (crop_px, crop_px))

@@ -1,5 +1,6 @@
 """Pipeline stages: ``capture`` (camera -> Image), ``rectify`` (Image -> Image in the robot
-frame), ``segment`` (Image -> FilmSet of films named by the layout).
+frame), ``segment`` (Image -> FilmSet of films named by the layout), ``register`` (Plan ->
+Plan moved onto the slide as the bed camera sees it, :mod:`labflow_vision.registration`).
 
 Heavy work (rectification maps, segmentation) runs in a worker thread, so the event loop keeps
 serving devices meanwhile.
@@ -8,14 +9,17 @@ serving devices meanwhile.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflow.checks import PluginRef
-from labflow.protocols import FilmSet, Image
+from labflow.geometry import Pose
+from labflow.protocols import FilmSet, Image, Plan, Target
 
 Emit = Callable[[Any], Awaitable[None]]
 
@@ -202,3 +206,147 @@ class SegmentStage:
                               unassigned=summary.get("unassigned", []))
             image = Image(item.pixels, item.frame, {**item.metadata, "labels": result.labels})
             await emit(FilmSet(result.films, image=image, batch=batch))
+
+
+class RegisterParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    calibration: str = Field(description="the bed camera's calibration file (or "
+                             "'simulated-bench'); the station's serves when it is the same")
+    mm_per_px: float = Field(0.05, gt=0, le=10, description="rectified pixel size")
+    segmenter: Annotated[str, PluginRef("segmenter")] = Field(
+        "classical", description="a registered segmenter")
+    segmenter_params: dict[str, Any] = Field(default_factory=dict)
+    min_films: int = Field(3, ge=2, description="films that must match to trust a fit")
+    max_shift_mm: float = Field(2.0, gt=0, description="larger shifts are refused")
+    max_rotation_deg: float = Field(3.0, gt=0, le=45, description="larger rotations are refused")
+    max_residual_mm: float = Field(0.08, gt=0, description="a worse fit (RMS) is refused")
+    outlier_mm: float = Field(0.3, gt=0, description="a film further off the fit is dropped")
+
+
+class RegisterStage:
+    """Before a slide's first contact, a look through the bed camera (role ``camera``) finds
+    where the slide really lies; its plan (poses and film regions) moves by that rigid motion.
+
+    A slide whose registration cannot be trusted (too few films matched, a motion beyond the
+    limits, a poor fit) is not measured blind: its plan goes on with a ``refusal``, so every
+    contact is stored as skipped with the reason, and the run goes on to the next slide.
+    Each slide's measured motion goes to ``summary.json`` under ``registration``. The stage
+    takes its next item only once the stage after it is done with a plan, so a ``load_slide``
+    stage before it still exchanges a slide only after the last one is measured.
+    """
+
+    Params = RegisterParams
+
+    def __init__(self, **params: Any) -> None:
+        from labflow_vision.pipeline import make_segmenter
+
+        self.params = p = RegisterParams.model_validate(params)
+        self.segmenter = make_segmenter(p.segmenter, p.segmenter_params)
+        self._rectifier: Any = None
+
+    def describe(self, graph: Any) -> str:
+        p = self.params
+        return (f"each slide on the bed by its films (refused beyond {p.max_shift_mm:g} mm, "
+                f"{p.max_rotation_deg:g} deg or {p.max_residual_mm:g} mm RMS)")
+
+    def _make(self, ctx: Any) -> Any:
+        from labflow_vision.rectify import Rectifier
+
+        rect = Rectifier(_calibration(self.params.calibration, ctx), self.params.mm_per_px)
+        rect.maps()
+        return rect
+
+    def _seen(self, pixels: Any) -> Any:
+        """The centroids (n, 2) in mm of the films in one bed-camera frame (on a thread)."""
+        import numpy as np
+
+        from labflow_vision.films import mask_centroid
+        from labflow_vision.pipeline import check_scale
+
+        check_scale(pixels, self._rectifier.calibration)
+        frame = self._rectifier.frame
+        seg = self.segmenter.find(self._rectifier.rectify(pixels), 1.0 / frame.mm_per_px)
+        return np.array([mask_centroid(soft, frame) for soft in seg.films]).reshape(-1, 2)
+
+    async def run(self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Emit) -> None:
+        from labflow_vision.imageio import as_bgr8
+
+        if inbox is None:
+            raise ValueError("the register stage needs an upstream stage that plans targets")
+        camera = ctx.device("camera")
+        rules = getattr(ctx.effector, "rules", None)
+        async for item in inbox:
+            if not isinstance(item, Plan):
+                await emit(item)
+                continue
+            await ctx.checkpoint()
+            if self._rectifier is None:
+                self._rectifier = await asyncio.to_thread(self._make, ctx)
+            pixels = as_bgr8(await camera.capture(), "bed camera frame")
+            seen = await asyncio.to_thread(self._seen, pixels)
+            await emit(await self._registered(ctx, item, seen, rules))
+            # Hold the next item until this slide is measured: a load_slide stage upstream
+            # waits on this stage, so it exchanges the slide only once the measure stage is done.
+            await ctx.wait_downstream()
+
+    async def _registered(self, ctx: Any, plan: Plan, seen: Any, rules: Any) -> Plan:
+        """The plan moved onto the slide as the bed camera sees it, or refused."""
+        from labflow_vision.registration import Registration, register
+
+        p = self.params
+        imaged = {f.id: f.centroid for f in plan.films}
+        radius = max((math.dist(c, (sum(x for x, _ in imaged.values()) / len(imaged),
+                                    sum(y for _, y in imaged.values()) / len(imaged)))
+                      for c in imaged.values()), default=0.0)
+        gate = p.max_shift_mm + radius * math.radians(p.max_rotation_deg) + p.outlier_mm
+        found = register(imaged, seen, gate_mm=gate, outlier_mm=p.outlier_mm,
+                         min_films=min(p.min_films, max(len(imaged), 1)))
+        problem = found if isinstance(found, str) else self._implausible(found)
+        record = found.record() if isinstance(found, Registration) else {
+            "films_imaged": len(imaged), "films_seen": len(seen)}
+        if problem:
+            ctx.log.warning("slide %s is not measured: its registration on the bed failed: %s",
+                            plan.batch, problem)
+            ctx.record_slide("registration", plan.batch, {**record, "refused": problem})
+            await ctx.publish("registration", batch=plan.batch, refused=problem, **record)
+            return replace(plan, refusal=f"slide not registered on the bed: {problem}")
+        assert isinstance(found, Registration)
+        ctx.log.info("slide %s on the bed: %+.3f, %+.3f mm, %+.3f deg (%d films, %.3f mm RMS)",
+                     plan.batch, record["dx_mm"], record["dy_mm"], record["rotation_deg"],
+                     found.films_matched, found.residual_mm)
+        ctx.record_slide("registration", plan.batch, record)
+        await ctx.publish("registration", batch=plan.batch, **record)
+        return _moved(plan, found.motion, rules)
+
+    def _implausible(self, found: Any) -> str:
+        p = self.params
+        dx, dy = found.shift_at_center
+        if max(abs(dx), abs(dy)) > p.max_shift_mm:
+            return f"a shift of ({dx:+.2f}, {dy:+.2f}) mm is beyond {p.max_shift_mm:g} mm"
+        if abs(found.motion.rotation_deg) > p.max_rotation_deg:
+            return (f"a rotation of {found.motion.rotation_deg:+.2f} deg is beyond "
+                    f"{p.max_rotation_deg:g} deg")
+        if found.residual_mm > p.max_residual_mm:
+            return (f"the fit is off by {found.residual_mm:.3f} mm RMS over "
+                    f"{found.films_matched} films (at most {p.max_residual_mm:g} mm)")
+        return ""
+
+
+def _moved(plan: Plan, motion: Any, rules: Any) -> Plan:
+    """Every pose and film region of ``plan`` carried by ``motion``.
+
+    A yaw the rotation pushes just past the head's range is held at its end: the contact
+    check judges the held pose against the moved film, as for any pose.
+    """
+    lo, hi = (rules.yaw_min_deg, rules.yaw_max_deg) if rules is not None else (-math.inf,
+                                                                                math.inf)
+
+    def pose(p: Pose) -> Pose:
+        q = motion.pose(p)
+        return Pose(q.x, q.y, min(max(q.theta_deg, lo), hi)) if lo <= p.theta_deg <= hi else q
+
+    films = [replace(f, region=motion.region(f.region),
+                     centroid=tuple(float(v) for v in motion.apply(f.centroid)))
+             for f in plan.films]
+    targets = [Target(t.film, t.index, pose(t.pose)) for t in plan.targets]
+    return replace(plan, targets=targets, films=films)

@@ -118,3 +118,11 @@ def test_the_run_keeps_the_bench_truth_and_an_ideal_bench_lands_as_intended(run_
         assert line["actual"] == pytest.approx(line["intended"], abs=1e-9)
         assert line["poor"] is False and line["contact_ohm"] == 0.0 and line["intensity"] == 1.0
         assert line["overtravel_mm"] > 0
+
+
+def test_the_slide_already_on_the_bed_registers_where_it_was_imaged(run):
+    summary, *_ = run
+    reg = summary["registration"]["0"]  # the one-slide recipe registers too: no exchange
+    assert reg["films_matched"] == reg["films_imaged"] == 8 and "refused" not in reg
+    assert abs(reg["dx_mm"]) < 0.01 and abs(reg["dy_mm"]) < 0.01
+    assert abs(reg["rotation_deg"]) < 0.02 and reg["residual_mm"] < 0.02

@@ -1,0 +1,134 @@
+"""Per-slide registration on the bed: a second look after each exchange moves the plan.
+
+A two-slide campaign on an otherwise exact bench whose exchanges shift each slide by up to
+0.4 mm and turn it by up to 1 deg: with the ``register`` stage the motion it measures is the
+truth's exchange, and the contacts land on the slide where they were planned; without it they
+land off by the exchange. The truth (``bench.json``, ``contacts.jsonl``) is read only here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from labflow.store import Store
+from labflow_sim.realism import Exchange
+
+EXCHANGE = "bench: {preset: ideal, exchange_shift_mm: 0.4, exchange_rotation_deg: 1.0}"
+REGISTER = ("  - {stage: register, devices: {camera: bed_camera}, "
+            "params: {calibration: simulated-bench}}\n")
+EDITS = {"params: {count: 29}": "params: {count: 2}", "bench: realistic": EXCHANGE,
+         "points: 40}": "points: 4}"}
+
+
+def _campaign(tmp, small_slide_recipe, run_labflow, edits):
+    recipe = small_slide_recipe("photoconductivity-campaign.yaml", tmp, {**EDITS, **edits})
+    proc = run_labflow("run", recipe, "--out", tmp / "run")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp / "run" / "summary.json").read_text())
+    store = Store(tmp / "run")
+    rows = list(store.measurements())
+    store.close()
+    truth = tmp / "truth"
+    exchanges = {e["batch"]: e for e in json.loads((truth / "bench.json").read_text())
+                 ["exchanges"]}
+    contacts = [json.loads(line) for line in (truth / "contacts.jsonl").read_text().splitlines()]
+    return summary, rows, exchanges, contacts, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def registered(tmp_path_factory, small_slide_recipe, run_labflow):
+    return _campaign(tmp_path_factory.mktemp("registered"), small_slide_recipe, run_labflow, {})
+
+
+@pytest.fixture(scope="module")
+def unregistered(tmp_path_factory, small_slide_recipe, run_labflow):
+    return _campaign(tmp_path_factory.mktemp("unregistered"), small_slide_recipe, run_labflow,
+                     {REGISTER: ""})
+
+
+def _true_motion(exchange: dict, at: list[float]) -> tuple[float, float, float]:
+    """The truth's exchange as (dx, dy) of the point ``at`` and the rotation."""
+    e = Exchange(exchange["dx_mm"], exchange["dy_mm"], exchange["rotation_deg"],
+                 tuple(exchange["center_mm"]))
+    moved = e.to_bed(np.array([at]))[0]
+    return float(moved[0] - at[0]), float(moved[1] - at[1]), e.rotation_deg
+
+
+def _landing_errors(contacts: list[dict], rows: list[dict], exchanges: dict,
+                    registration: dict) -> list[float]:
+    """How far each contact landed on the slide from where it was planned on the station's
+    image: the truth's ``actual`` (on the slide as imaged) against the stored pose taken back
+    through the run's own registration (the identity when there was none)."""
+    out = []
+    for c in contacts:
+        reg = registration.get(c["slide"])
+        x, y = c["intended"][:2]
+        if reg is not None:
+            t = -math.radians(reg["rotation_deg"])
+            cx, cy = reg["center_mm"]
+            u, v = x - reg["dx_mm"] - cx, y - reg["dy_mm"] - cy
+            x, y = cx + math.cos(t) * u - math.sin(t) * v, cy + math.sin(t) * u + math.cos(t) * v
+        out.append(math.hypot(c["actual"][0] - x, c["actual"][1] - y))
+    assert {str(r["batch"]) for r in rows} == set(exchanges)
+    return out
+
+
+def test_the_measured_motion_is_the_exchange(registered):
+    summary, _, exchanges, _, _ = registered
+    reg = summary["registration"]
+    assert set(reg) == {"0", "1"}
+    assert any(math.hypot(e["dx_mm"], e["dy_mm"]) > 0.15 for e in exchanges.values())
+    for batch, r in reg.items():
+        dx, dy, rot = _true_motion(exchanges[batch], r["center_mm"])
+        assert abs(r["dx_mm"] - dx) < 0.02 and abs(r["dy_mm"] - dy) < 0.02, (batch, r, dx, dy)
+        assert abs(r["rotation_deg"] - rot) < 0.05, (batch, r, rot)
+        assert r["films_matched"] == r["films_imaged"] == 8 and r["residual_mm"] < 0.03
+
+
+def test_with_registration_contacts_land_where_planned(registered):
+    summary, rows, exchanges, contacts, _ = registered
+    assert summary["state"] == "finished" and summary["measurements"] >= 16
+    errors = _landing_errors(contacts, rows, exchanges, summary["registration"])
+    assert len(errors) == summary["measurements"]
+    assert max(errors) < 0.03, sorted(errors)[-5:]
+
+
+def test_without_registration_contacts_land_off_by_the_exchange(unregistered):
+    summary, rows, exchanges, contacts, _ = unregistered
+    assert "registration" not in summary
+    errors = _landing_errors(contacts, rows, exchanges, {})
+    biggest = max(math.hypot(e["dx_mm"], e["dy_mm"]) for e in exchanges.values())
+    assert max(errors) > 0.5 * biggest > 0.07
+
+
+@pytest.fixture(scope="module")
+def refused(tmp_path_factory, small_slide_recipe, run_labflow):
+    # Slide 1's exchange turns it by 0.93 deg (slide 0's by 0.22): beyond a 0.5 deg limit.
+    strict = REGISTER.replace("calibration: simulated-bench",
+                              "calibration: simulated-bench, max_rotation_deg: 0.5")
+    return _campaign(tmp_path_factory.mktemp("refused"), small_slide_recipe, run_labflow,
+                     {REGISTER: strict})
+
+
+def test_a_slide_that_cannot_be_registered_is_not_measured_blind(refused):
+    summary, rows, exchanges, contacts, stderr = refused
+    assert abs(exchanges["1"]["rotation_deg"]) > 0.5 > abs(exchanges["0"]["rotation_deg"])
+    assert summary["state"] == "finished"
+    reg = summary["registration"]
+    assert "refused" not in reg["0"] and "beyond 0.5 deg" in reg["1"]["refused"]
+    # Every contact of slide 1 is kept, skipped with the reason; none was touched.
+    ones = [r for r in rows if r["batch"] == "1"]
+    assert ones and all(r["status"] == "skipped" for r in ones)
+    assert all(r["reason"].startswith("slide not registered on the bed: a rotation of")
+               for r in ones)
+    assert not [c for c in contacts if c["slide"] == "1"]
+    assert [c["slide"] for c in contacts] == ["0"] * summary["measurements"]
+    s = summary
+    assert s["planned"] == s["measurements"] + s["skipped"] + s["unplaced"]
+    assert any(k.startswith("skipped: slide not registered") for k in s["reasons"])
+    said = [line for line in stderr.splitlines() if "slide 1 is not measured" in line]
+    assert len(said) == 1 and "Traceback" not in stderr, stderr

@@ -36,6 +36,14 @@ class RigidMotion:
         c, s = math.cos(t), math.sin(t)
         return np.array([[c, -s], [s, c]])
 
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> RigidMotion:
+        """The motion a :meth:`Registration.record` describes (``summary.json``)."""
+        c = np.asarray(record["center_mm"], float)
+        turn = cls(float(record["rotation_deg"]))
+        t = c + [float(record["dx_mm"]), float(record["dy_mm"])] - turn.apply(c)
+        return cls(turn.rotation_deg, (float(t[0]), float(t[1])))
+
     def apply(self, xy: np.ndarray) -> np.ndarray:
         """Points (..., 2) moved."""
         return np.asarray(xy, float) @ self._rot().T + np.asarray(self.shift)

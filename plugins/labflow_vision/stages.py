@@ -345,8 +345,9 @@ def _moved(plan: Plan, motion: Any, rules: Any) -> Plan:
         q = motion.pose(p)
         return Pose(q.x, q.y, min(max(q.theta_deg, lo), hi)) if lo <= p.theta_deg <= hi else q
 
-    films = [replace(f, region=motion.region(f.region),
-                     centroid=tuple(float(v) for v in motion.apply(f.centroid)))
-             for f in plan.films]
+    films = []
+    for f in plan.films:
+        cx, cy = motion.apply(f.centroid)
+        films.append(replace(f, region=motion.region(f.region), centroid=(float(cx), float(cy))))
     targets = [Target(t.film, t.index, pose(t.pose)) for t in plan.targets]
     return replace(plan, targets=targets, films=films)

@@ -14,6 +14,8 @@ from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose
 from labflow_fourpoint.bench.placement import (
     RECIPE,
+    as_imaged,
+    bench_errors,
     bench_recipe,
     by_slide,
     column,
@@ -202,6 +204,34 @@ def test_by_slide_shows_each_slides_systematic_error_and_signed_g_ph():
     assert [g[:5] for g in got] == [("0", 2, 0.1, 0.1, "+0.100, +0.000"),
                                     ("1", 1, 0.2, 0.2, "+0.000, +0.200")]
     assert [g[7:] for g in got] == [("+0.000%", 0.99), ("-2.000%", 0.98)]
+
+
+def test_a_registered_slides_poses_are_scored_on_the_slide_as_imaged():
+    # Slide 1 was registered on the bed 0.5 mm along +x and turned 90 deg about (10, 0): a
+    # stored pose at (10.5, 1) yaw 95 was meant at (11, 0) yaw 5 on the slide as imaged.
+    reg = {"1": {"dx_mm": 0.5, "dy_mm": 0.0, "rotation_deg": 90.0, "center_mm": [10.0, 0.0]},
+           "2": {"refused": "too few films", "films_imaged": 3, "films_seen": 0}}
+    contacts = [line(intended=(10.5, 1.0, 95.0), slide="1"),
+                line(intended=(3.0, 4.0, 5.0), slide="2")]
+    rows = [{"batch": "1", "x_mm": 10.5, "y_mm": 1.0, "yaw_deg": 95.0},
+            {"batch": "2", "x_mm": 3.0, "y_mm": 4.0, "yaw_deg": 5.0}]
+    moved, stored = as_imaged(contacts, rows, reg)
+    assert moved[0]["intended"] == pytest.approx([11.0, 0.0, 5.0])
+    assert (stored[0]["x_mm"], stored[0]["y_mm"], stored[0]["yaw_deg"]) == pytest.approx(
+        (11.0, 0.0, 5.0))
+    assert moved[1]["intended"] == [3.0, 4.0, 5.0] and stored[1] == rows[1]  # not registered
+
+
+def test_bench_errors_fix_named_errors_and_name_a_wrong_one(tmp_path):
+    errors = bench_errors(["arm_length_error_mm=0", "backlash_x_mm=0.01"])
+    assert errors == {"arm_length_error_mm": 0.0, "backlash_x_mm": 0.01}
+    lab = yaml.safe_load(bench_recipe(RECIPE, "realistic", 1, 0, tmp_path, errors)
+                         .read_text())["devices"]["lab"]["params"]
+    assert lab["bench"] == {"preset": "realistic", **errors}
+    with pytest.raises(UsageError, match="no bench error 'arm_mm'"):
+        bench_errors(["arm_mm=0"])
+    with pytest.raises(UsageError, match="must be a number"):
+        bench_errors(["arm_length_error_mm=zero"])
 
 
 # --- the recipe it runs -----------------------------------------------------------------------

@@ -64,6 +64,9 @@ class PlacementBench:
                             help="which bench columns to run")
         parser.add_argument("--keep", metavar="DIR",
                             help="keep each bench's run (its truth in sim-truth/) in DIR/<bench>")
+        parser.add_argument("--error", action="append", metavar="NAME=VALUE",
+                            help="fix one bench error on both benches (repeatable), e.g. "
+                                 "arm_length_error_mm=0 to isolate the others")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_fourpoint.bench.placement import run

@@ -15,7 +15,9 @@ hand-made inputs):
 
 * placement error: ``film_offset_true`` (where the midpoint really was, from the film's true
   centroid) against the intended midpoint's offset from labflow's own centroid of that film
-  (from its stored region), so calibration, registration, segmentation and mechanics all count;
+  (from its stored region), so calibration, registration, segmentation and mechanics all count
+  (a registered slide's intended poses are first taken back onto the slide as it was imaged,
+  through the run's own registration, :func:`as_imaged`: the frame of the truth's ``actual``);
 * yaw error: ``actual`` yaw - ``intended`` yaw, as an undirected line's angle (within +-90 deg);
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
 * G_ph error: each valid measurement's ``g_ph_S`` against the truth's G_ph along the line the
@@ -81,6 +83,32 @@ def region_centroid(region: Region) -> tuple[float, float]:
         x, y = region.centroid()
         return float(x), float(y)
     raise ValueError("a film region that is neither a mask nor a polygon has no centroid here")
+
+
+def as_imaged(contacts: Sequence[Contact], rows: Sequence[Row],
+              registration: Mapping[str, Mapping[str, Any]]
+              ) -> tuple[list[Contact], list[Row]]:
+    """Touchdowns' ``intended`` and stored poses taken back onto the slide as it was imaged,
+    through the run's own registration of each slide (``summary.json``'s ``registration``):
+    what labflow meant on the film, in the frame of the truth's ``actual``. A slide without a
+    registration (or a refused one) stays as it is."""
+    from labflow_vision.registration import RigidMotion
+
+    back = {batch: RigidMotion.from_record(r).inverse() for batch, r in registration.items()
+            if "refused" not in r and "center_mm" in r}
+
+    def pose(batch: str, x: float, y: float, yaw: float) -> Pose:
+        motion = back.get(batch)
+        return motion.pose(Pose(x, y, yaw)) if motion is not None else Pose(x, y, yaw)
+
+    moved_contacts: list[Contact] = [
+        {**c, "intended": pose(slide_of(c), *map(float, c["intended"])).as_list()}
+        for c in contacts]
+    moved_rows: list[Row] = []
+    for r in rows:
+        p = pose(str(r["batch"]), r["x_mm"], r["y_mm"], r["yaw_deg"])
+        moved_rows.append({**r, "x_mm": p.x, "y_mm": p.y, "yaw_deg": p.theta_deg})
+    return moved_contacts, moved_rows
 
 
 def slide_of(contact: Contact) -> str:
@@ -229,10 +257,28 @@ def by_slide(contacts: Sequence[Contact], rows: Sequence[Row],
 # --- running the pipeline ---------------------------------------------------------------------
 
 
-def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> Path:
-    """``recipe`` for one bench column, written to ``out``: its ``sim-lab`` on ``bench`` and
-    lab ``seed`` (its truth only in the run's ``sim-truth/``), ``slides`` slides captured,
-    no sinks and no analysis."""
+def bench_errors(pairs: Sequence[str]) -> dict[str, float]:
+    """``NAME=VALUE`` pairs (``--error``) as bench-error overrides, checked by name."""
+    from labflow_sim.realism import TABLE
+
+    out: dict[str, float] = {}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in TABLE:
+            raise UsageError(f"--error {pair}: no bench error '{name}' (one of "
+                             f"{', '.join(TABLE)})")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise UsageError(f"--error {pair}: the value must be a number") from None
+    return out
+
+
+def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path,
+                 errors: Mapping[str, float] | None = None) -> Path:
+    """``recipe`` for one bench column, written to ``out``: its ``sim-lab`` on ``bench`` (with
+    ``errors`` fixed, whatever the preset) and lab ``seed`` (its truth only in the run's
+    ``sim-truth/``), ``slides`` slides captured, no sinks and no analysis."""
     try:
         doc = yaml.safe_load(recipe.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -243,7 +289,8 @@ def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path) ->
     if len(labs) != 1:
         raise UsageError(f"{recipe}: bench placement needs a recipe with one sim-lab device")
     params = {k: v for k, v in (labs[0].get("params") or {}).items() if k != "truth_dir"}
-    labs[0]["params"] = {**params, "seed": seed, "bench": bench, "truth_maps": False}
+    preset: str | dict[str, Any] = {"preset": bench, **errors} if errors else bench
+    labs[0]["params"] = {**params, "seed": seed, "bench": preset, "truth_maps": False}
     capture = [s for s in doc.get("pipeline") or [] if s.get("stage") == "capture"]
     counted = [s for s in capture if "count" in (s.get("params") or {})]
     if counted:
@@ -284,14 +331,17 @@ def score_run(run_dir: Path, probe_mm: float, per_hour: float
     from labflow_sim.truth import load_slide
 
     truth = run_dir / "sim-truth"
-    contacts = read_contacts(truth)
+    contacts: list[Contact] = list(read_contacts(truth))
     store = Store(run_dir)
     try:
         centroids = {(batch, f.id): region_centroid(f.region) if f.region is not None
                      else f.centroid for batch, f in store.film_objects()}
-        measurements = list(store.measurements())
+        measurements: list[Row] = list(store.measurements())
+        registration = store.slide_records().get("registration", {})
     finally:
         store.close()
+    # Registered slides' poses are on the bed; the truth's actual poses on the slide as imaged.
+    contacts, measurements = as_imaged(contacts, measurements, registration)
     slides: dict[str, Any] = {}
 
     def truth_along(slide: str, pose: Pose) -> float:
@@ -308,7 +358,8 @@ def score_run(run_dir: Path, probe_mm: float, per_hour: float
         raise UsageError(f"{run_dir}: {exc}") from None
 
 
-def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
+def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path,
+              errors: Mapping[str, float] | None = None
               ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
     """Run ``recipe`` on one bench through the full stack (unbounded simulated clock) in
     ``out/<bench>`` (its truth in ``sim-truth/`` there), and score it (:func:`score_run`)."""
@@ -321,7 +372,7 @@ def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
     run_dir = out / bench
     if run_dir.exists():
         raise UsageError(f"{run_dir} exists already: keep each bench run in a new folder")
-    path = bench_recipe(recipe, bench, slides, seed, out)
+    path = bench_recipe(recipe, bench, slides, seed, out, errors)
     clock = clocks.SimClock(math.inf)
     engine = Engine(compile_recipe(recipes.load_checked(path)), run_dir, clock)
     outcome = clock.run(engine.run)
@@ -342,6 +393,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json and not Path(args.json).resolve().parent.is_dir():
         raise UsageError(f"{args.json}: its folder does not exist")
     benches = BENCHES if args.bench == "both" else (args.bench,)
+    errors = bench_errors(getattr(args, "error", None) or [])
     keep = Path(args.keep) if args.keep else None
     taken = [str(keep / b) for b in benches if keep is not None and (keep / b).exists()]
     if taken:
@@ -352,10 +404,12 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = keep or Path(tmp)
         for bench in benches:
-            columns[bench], rows = run_bench(recipe, bench, args.slides, args.seed, out)
+            columns[bench], rows = run_bench(recipe, bench, args.slides, args.seed, out,
+                                             errors)
             slides += [(bench, *r) for r in rows]
     wall = time.perf_counter() - t0
-    print(f"{recipe.name}, {args.slides} slide(s), lab seed {args.seed}, "
+    fixed = "".join(f", {k} = {v:g}" for k, v in errors.items())
+    print(f"{recipe.name}, {args.slides} slide(s), lab seed {args.seed}{fixed}, "
           f"{wall:.0f} s of wall time; figures per touchdown unless stated")
     print(format_table(("", *benches),
                        [(label, *("-" if columns[b][k] is None else columns[b][k]

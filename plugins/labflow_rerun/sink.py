@@ -305,6 +305,17 @@ class RerunSink:
             ),
         )
 
+    def _on_registration(self, batch: str, refused: str | None = None, **found: Any) -> None:
+        """The register stage's motion of a slide onto the bed (or why it refused), as text."""
+        if refused:
+            text, level = f"slide {batch} not registered on the bed: {refused}", "WARN"
+        else:
+            text, level = (f"slide {batch} on the bed: {found['dx_mm']:+.3f}, "
+                           f"{found['dy_mm']:+.3f} mm, {found['rotation_deg']:+.3f} deg "
+                           f"({found['films_matched']} films, {found['residual_mm']:.3f} mm RMS)"
+                           ), "INFO"
+        self.rec.log("registration", self.rr.TextLog(text, level=level))
+
     def _on_slide_analysis(self, batch: str, trend: dict, **_: Any) -> None:
         line = []
         for x, median, _film in sorted(trend.get("points", ()), key=lambda p: p[0]):

@@ -190,3 +190,18 @@ def test_every_plot_shows_its_units_and_the_trend_is_drawn_y_up(tmp_path, read_r
     # the trend's space: +X right, +Y up (rerun's ViewDir: Up 1, Right 3), like a plot
     xyz = read_rrd(tmp_path / "run.rrd")["/trend"]["ViewCoordinates:xyz"]
     assert [row[0][:2] for row in xyz] == [[3, 1]]
+
+
+def test_each_slides_registration_is_logged_as_a_line(tmp_path, read_rrd, probe_run):
+    sink = RerunSink(probe_run)
+    found = {"dx_mm": 0.1303, "dy_mm": -0.0622, "rotation_deg": -0.934, "residual_mm": 0.0035,
+             "films_matched": 8, "films_imaged": 8, "films_seen": 8, "center_mm": [60.0, 45.0]}
+    sink.handle(Event("registration", {"batch": "0", **found}, t_sim=1.0))
+    sink.handle(Event("registration", {"batch": "1", "films_imaged": 8, "films_seen": 1,
+                                       "refused": "only 1 of 8 imaged films matched"}, 2.0))
+    sink.close()
+    log = read_rrd(tmp_path / "run.rrd")["/registration"]
+    texts = [t[0] for t in log["TextLog:text"] if t]
+    assert texts == ["slide 0 on the bed: +0.130, -0.062 mm, -0.934 deg (8 films, 0.004 mm RMS)",
+                     "slide 1 not registered on the bed: only 1 of 8 imaged films matched"]
+    assert [lv[0] for lv in log["TextLog:level"] if lv] == ["INFO", "WARN"]

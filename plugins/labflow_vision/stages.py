@@ -280,11 +280,13 @@ class RegisterStage:
                 await emit(item)
                 continue
             await ctx.checkpoint()
-            if self._rectifier is None:
-                self._rectifier = await asyncio.to_thread(self._make, ctx)
-            pixels = as_bgr8(await camera.capture(), "bed camera frame")
-            seen = await asyncio.to_thread(self._seen, pixels)
-            await emit(await self._registered(ctx, item, seen, rules))
+            if item.targets:  # (a plan with no targets touches nothing: nothing to move)
+                if self._rectifier is None:
+                    self._rectifier = await asyncio.to_thread(self._make, ctx)
+                pixels = as_bgr8(await camera.capture(), "bed camera frame")
+                seen = await asyncio.to_thread(self._seen, pixels)
+                item = await self._registered(ctx, item, seen, rules)
+            await emit(item)
             # Hold the next item until this slide is measured: a load_slide stage upstream
             # waits on this stage, so it exchanges the slide only once the measure stage is done.
             await ctx.wait_downstream()
@@ -300,7 +302,7 @@ class RegisterStage:
                       for c in imaged.values()), default=0.0)
         gate = p.max_shift_mm + radius * math.radians(p.max_rotation_deg) + p.outlier_mm
         found = register(imaged, seen, gate_mm=gate, outlier_mm=p.outlier_mm,
-                         min_films=min(p.min_films, max(len(imaged), 1)))
+                         min_films=p.min_films)
         problem = found if isinstance(found, str) else self._implausible(found)
         record = found.record() if isinstance(found, Registration) else {
             "films_imaged": len(imaged), "films_seen": len(seen)}

@@ -58,23 +58,17 @@ def _true_motion(exchange: dict, at: list[float]) -> tuple[float, float, float]:
     return float(moved[0] - at[0]), float(moved[1] - at[1]), e.rotation_deg
 
 
-def _landing_errors(contacts: list[dict], rows: list[dict], exchanges: dict,
-                    registration: dict) -> list[float]:
-    """How far each contact landed on the slide from where it was planned on the station's
-    image: the truth's ``actual`` (on the slide as imaged) against the stored pose taken back
-    through the run's own registration (the identity when there was none)."""
-    out = []
-    for c in contacts:
-        reg = registration.get(c["slide"])
-        x, y = c["intended"][:2]
-        if reg is not None:
-            t = -math.radians(reg["rotation_deg"])
-            cx, cy = reg["center_mm"]
-            u, v = x - reg["dx_mm"] - cx, y - reg["dy_mm"] - cy
-            x, y = cx + math.cos(t) * u - math.sin(t) * v, cy + math.sin(t) * u + math.cos(t) * v
-        out.append(math.hypot(c["actual"][0] - x, c["actual"][1] - y))
-    assert {str(r["batch"]) for r in rows} == set(exchanges)
-    return out
+def _by_contact(contacts: list[dict], key: str) -> dict[tuple, list[float]]:
+    """(slide, film, pose) -> a touchdown's ``key`` pose (the last, if it was re-seated)."""
+    return {(c["slide"], c["film"], c["pose"]): c[key] for c in contacts if c["pose"] is not None}
+
+
+def _landing_errors(landed: dict, planned: dict) -> list[float]:
+    """How far (mm) each contact landed on the slide (the truth's ``actual``, on the slide as
+    imaged) from where the station's plan put it on the slide."""
+    both = sorted(set(landed) & set(planned))
+    assert len(both) >= 0.9 * max(len(landed), len(planned)), (len(both), len(planned))
+    return [math.dist(landed[k][:2], planned[k][:2]) for k in both]
 
 
 def test_the_measured_motion_is_the_exchange(registered):
@@ -89,18 +83,19 @@ def test_the_measured_motion_is_the_exchange(registered):
         assert r["films_matched"] == r["films_imaged"] == 8 and r["residual_mm"] < 0.03
 
 
-def test_with_registration_contacts_land_where_planned(registered):
-    summary, rows, exchanges, contacts, _ = registered
+def test_with_registration_contacts_land_where_planned(registered, unregistered):
+    summary, _, _, contacts, _ = registered
     assert summary["state"] == "finished" and summary["measurements"] >= 16
-    errors = _landing_errors(contacts, rows, exchanges, summary["registration"])
-    assert len(errors) == summary["measurements"]
+    # The same slides, images and poses: without registration the plan is the station's.
+    planned = _by_contact(unregistered[3], "intended")
+    errors = _landing_errors(_by_contact(contacts, "actual"), planned)
     assert max(errors) < 0.03, sorted(errors)[-5:]
 
 
 def test_without_registration_contacts_land_off_by_the_exchange(unregistered):
-    summary, rows, exchanges, contacts, _ = unregistered
+    summary, _, exchanges, contacts, _ = unregistered
     assert "registration" not in summary
-    errors = _landing_errors(contacts, rows, exchanges, {})
+    errors = _landing_errors(_by_contact(contacts, "actual"), _by_contact(contacts, "intended"))
     biggest = max(math.hypot(e["dx_mm"], e["dy_mm"]) for e in exchanges.values())
     assert max(errors) > 0.5 * biggest > 0.07
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.geometry import Pose, Region
+from labflow.geometry import MaskRegion, PixelFrame, Pose, Region
 
 
 @dataclass(frozen=True)
@@ -61,17 +61,55 @@ class RigidMotion:
 
 
 class MovedRegion:
-    """A film region carried by a rigid motion: distances are the original's, exactly."""
+    """A film region carried by a rigid motion: distances are the original's, exactly.
+
+    For whatever draws or maps a film over a grid, a moved mask region also offers ``mask``
+    and ``frame``: its mask resampled onto a grid in the new place, at its own pixel size.
+    """
 
     def __init__(self, region: Region, motion: RigidMotion) -> None:
         self.region, self.motion = region, motion
         self._back = motion.inverse()
+        self._raster: tuple[np.ndarray, PixelFrame] | None = None
 
     def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
         return self.region.clearance(self._back.apply(a), self._back.apply(b))
 
     def area(self) -> float:
         return self.region.area()
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self._rastered()[0]
+
+    @property
+    def frame(self) -> PixelFrame:
+        return self._rastered()[1]
+
+    def _rastered(self) -> tuple[np.ndarray, PixelFrame]:
+        import cv2
+
+        if self._raster is None:
+            inner = self.region
+            if not isinstance(inner, MaskRegion):
+                raise AttributeError("only a moved mask region has a mask")
+            h, w = inner.mask.shape
+            step = inner.frame.mm_per_px
+            corners = inner.frame.to_mm(np.array([[-1, -1], [w, -1], [-1, h], [w, h]], float))
+            moved = self.motion.apply(corners)
+            lo, hi = moved.min(0), moved.max(0)
+            frame = PixelFrame((float(lo[0]), float(lo[1])), step)
+            shape = (int(math.ceil((hi[1] - lo[1]) / step)) + 1,
+                     int(math.ceil((hi[0] - lo[0]) / step)) + 1)
+            # New pixel -> mm -> back through the motion -> the original mask's pixel: affine.
+            px = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+            src = inner.frame.to_px(self._back.apply(frame.to_mm(px)))
+            affine = np.column_stack([src[1] - src[0], src[2] - src[0], src[0]])
+            score = cv2.warpAffine(inner.mask.astype(np.float32), affine, shape[::-1],
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            self._raster = (score > 0.5, frame)
+        return self._raster
 
 
 def fit_rigid(src: np.ndarray, dst: np.ndarray) -> RigidMotion:

@@ -126,3 +126,8 @@ def test_the_slide_already_on_the_bed_registers_where_it_was_imaged(run):
     assert reg["films_matched"] == reg["films_imaged"] == 8 and "refused" not in reg
     assert abs(reg["dx_mm"]) < 0.01 and abs(reg["dy_mm"]) < 0.01
     assert abs(reg["rotation_deg"]) < 0.02 and reg["residual_mm"] < 0.02
+
+
+def test_the_maps_use_each_films_own_outline_after_registration(analysis):
+    films = analysis["0"]["film-maps#0"]["films"]
+    assert len(films) == 8 and not any(f["map"]["approximate"] for f in films)

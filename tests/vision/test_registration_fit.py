@@ -60,3 +60,17 @@ def test_poses_and_regions_move_together():
     assert motion.region(region).clearance(ma, mb) == pytest.approx(region.clearance(a, b))
     back = motion.inverse().apply(motion.apply(np.array([[1.0, 2.0]])))
     assert np.allclose(back, [[1.0, 2.0]])
+
+
+def test_a_moved_mask_region_rasters_where_it_now_lies():
+    # A 4 x 2 mm film turned 1 deg and shifted: its raster (for maps) sits where the motion
+    # puts it, with the same area.
+    frame = PixelFrame((40.0, 30.0), 0.05)
+    mask = np.zeros((60, 100), bool)
+    mask[10:50, 10:90] = True
+    region = MaskRegion(mask, frame)
+    motion = RigidMotion(1.0, (0.37, -0.21))
+    moved = motion.region(region)
+    raster = MaskRegion(moved.mask, moved.frame)
+    assert raster.area() == pytest.approx(region.area(), rel=0.01)
+    assert np.allclose(raster.centroid(), motion.apply(region.centroid()), atol=0.01)

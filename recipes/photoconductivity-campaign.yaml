@@ -5,8 +5,9 @@
 # imaged at the camera station while the one before it is still being measured, so vision,
 # pose prediction and planning of slide n+1 overlap the measurement of slide n; the load_slide
 # stage exchanges the slides (here the simulated lab, 30 s each; on a bench the operator-slides
-# device or a slide-robot plugin) only once the last pose of the previous slide is stored. The
-# run is resumable like any other:
+# device or a slide-robot plugin) only once the last pose of the previous slide is stored; the
+# register stage then finds where the exchange really put the slide (a look through the bed
+# camera) and moves the plan by it before the first contact. The run is resumable like any other:
 # `labflow run recipes/photoconductivity-campaign.yaml --resume DIR`.
 name: photoconductivity-campaign
 description: 24-hour photoconductivity campaign, 29 slides of drop-cast MAPb(Br1-xIx)3 gradients (simulated)

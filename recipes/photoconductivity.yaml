@@ -1,9 +1,11 @@
 # The paper's procedure on the simulated lab, started in-process: capture the slide, rectify
 # it to the robot frame with a calibration made from the simulator's fixtures, segment the
 # 35 films and name them by the layout, predict 3 contact poses per film with the default
-# SDCNN, plan the path on modelled travel time, then measure every pose with the four-point
-# probe (-40 V to +40 V, 40 points, dark and lit, buffered sweeps). Everything streams to
-# run.rrd (Rerun) and is committed to the run's store as it happens.
+# SDCNN, plan the path on modelled travel time, check where the slide lies with a second look
+# through the bed camera (register: about 0 here, the slide is imaged where it is probed), then
+# measure every pose with the four-point probe (-40 V to +40 V, 40 points, dark and lit,
+# buffered sweeps). Everything streams to run.rrd (Rerun) and is committed to the run's store
+# as it happens.
 name: photoconductivity
 description: Four-point photoconductivity map of a drop-cast MAPb(Br1-xIx)3 gradient (simulated)
 seed: 0

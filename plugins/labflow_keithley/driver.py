@@ -263,6 +263,27 @@ class Keithley2400:
         """One reading at ``level`` volts (NaN on overflow)."""
         return float((await self._call(self._point, float(level))).current[0])
 
+    async def burst(self, level: float, count: int, nplc: float = 0.1) -> Readings:
+        """``count`` quick readings at ``level`` volts (no source delay, ``nplc`` integration),
+        in one ``:READ?``: the spread of a held level, e.g. to judge a contact. The output
+        stays on at ``level``; the configured delay and integration are restored."""
+        if not 1 <= count <= 2500 or not 0.01 <= nplc <= 10:
+            raise ValueError("a burst takes 1-2500 readings at 0.01-10 NPLC")
+        return await self._call(self._burst, float(level), int(count), float(nplc))
+
+    def _burst(self, level: float, count: int, nplc: float) -> Readings:
+        for line in scpi.burst_lines(level, count, nplc):
+            self._write(line)
+        self.level_v = level
+        self._output(True)
+        per_reading = AUTOZERO_FACTOR * nplc / self.line_hz + READING_OVERHEAD_S
+        try:
+            text = self._query(":READ?", count * per_reading)
+        finally:
+            for line in scpi.end_burst_lines(self.p.nplc, self.p.source_delay_s):
+                self._write(line)
+        return scpi.parse_readings(text, expected=count)
+
     # -- safety --
 
     async def make_safe(self) -> None:

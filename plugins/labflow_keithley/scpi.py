@@ -77,6 +77,21 @@ def end_sweep_lines() -> list[str]:
     return [":SOUR:VOLT:MODE FIX", ":TRIG:COUN 1"]
 
 
+def burst_lines(level: float, count: int, nplc: float) -> list[str]:
+    """``count`` readings at a fixed ``level``, quick: no source delay, ``nplc`` integration.
+
+    One message (``;``-joined), then one ``:READ?`` returns them all; for a contact check on a
+    level the output already holds, so no settling is needed between them.
+    """
+    return [f":SOUR:VOLT:MODE FIX;:SOUR:VOLT {level:g};:SOUR:DEL 0;"
+            f":SENS:CURR:NPLC {nplc:g};:TRIG:COUN {count:d}"]
+
+
+def end_burst_lines(nplc: float, source_delay_s: float) -> list[str]:
+    """Back to the configured integration, source delay and one reading per trigger."""
+    return [f":SENS:CURR:NPLC {nplc:g};:SOUR:DEL {source_delay_s:g};:TRIG:COUN 1"]
+
+
 def ramp_levels(start: float, step: float) -> list[float]:
     """Levels from ``start`` to 0 V in steps of at most ``step`` volts, ending exactly at 0."""
     if start == 0 or not math.isfinite(start):

@@ -15,6 +15,7 @@ is: nothing moves until it has homed again, which it does itself before the next
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -570,6 +571,21 @@ class Marlin:
             touched.append(await self.touch_off(sensor))
         self.surface = SurfaceMap.fit(touched, kind)
         return self.surface
+
+    async def press(self, contact: Contact, depth_mm: float) -> Contact:
+        """Press a made contact ``depth_mm`` further down (a poor electrical contact often
+        comes good), never past the overtravel limit below the surface it was made on: with
+        a sensed surface the probe may already be one onset step past it. Returns the
+        contact at its new rest; a contact already at the limit stays where it is."""
+        if not contact.ok or contact.z_mm is None or contact.surface_mm is None:
+            raise MarlinError("press needs a made contact (a touchdown that rests on a surface)")
+        floor = floor_for(contact.surface_mm)
+        if contact.sensed:
+            floor += self.policy.onset_step_mm
+        z = max(contact.z_mm - max(depth_mm, 0.0), floor)
+        if z < contact.z_mm - 1e-9:
+            await self.move_z(z, self.params.z_slow_mm_s)
+        return dataclasses.replace(contact, z_mm=min(z, contact.z_mm))
 
     # -- stopping ---------------------------------------------------------------------------
 

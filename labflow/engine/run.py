@@ -353,6 +353,10 @@ class Engine:
             "time_scale": self.clock.time_scale,
             "reasons": self.store.reasons(),
         }
+        summarize = getattr(self.effector, "summarize", None)
+        if summarize is not None:  # the effector's own counts, from every stored measurement
+            extra = summarize(self.store.measurements())
+            summary.update({k: v for k, v in extra.items() if k not in summary})
         if error:
             summary["error"] = error
         if self.hub.detached:

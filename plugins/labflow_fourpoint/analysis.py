@@ -75,3 +75,24 @@ def photoconductance(
         flags.append("no-photoresponse")
     value = g_ph if not flags else math.nan
     return Photoconductance(value, g_dark if not flags else math.nan, r2, resid, flags)
+
+
+def contact_spread(currents: np.ndarray) -> float:
+    """The relative scatter of repeated readings at one level: std / |mean| (inf at 0 A,
+    NaN when any reading is missing)."""
+    i = np.asarray(currents, float)
+    if len(i) < 2 or not np.isfinite(i).all():
+        return math.nan
+    mean = abs(float(i.mean()))
+    return float(i.std(ddof=1)) / mean if mean > 0 else math.inf
+
+
+def poor_contact(currents: np.ndarray, max_spread: float, noise_a: float) -> bool:
+    """Whether repeated readings at one level say the contact is poor (noisy, intermittent):
+    they scatter by more than ``max_spread`` of their mean *and* by more than three times a
+    good contact's reading noise ``noise_a``, so a small current's own noise is never taken
+    for a poor contact. Readings that are missing (overflow) are left to the sweeps."""
+    i = np.asarray(currents, float)
+    if len(i) < 2 or not np.isfinite(i).all():
+        return False
+    return bool(i.std(ddof=1) > 3.0 * noise_a and contact_spread(i) > max_spread)

@@ -1,10 +1,21 @@
 """The ``fourpoint`` end effector: a four-point probe with LEDs, measuring photoconductance.
 
-One contact: validate the pose, move, touch down, let the contact settle, dark sweep, LEDs on
-and settle, lit sweep, make the contact safe (source to 0 V and off, then LEDs off), lift. By
-default the LEDs' decay runs while the probe lifts and travels: the next dark sweep waits only
-for what is left of it. ``led_decay: in_contact`` waits it out before lifting instead (the
-paper's strictly sequential procedure).
+One contact: validate the pose, move, touch down, let the contact settle, check the contact,
+dark sweep, LEDs on and settle, lit sweep, make the contact safe (source to 0 V and off, then
+LEDs off), lift. By default the LEDs' decay runs while the probe lifts and travels: the next
+dark sweep waits only for what is left of it. ``led_decay: in_contact`` waits it out before
+lifting instead (the paper's strictly sequential procedure).
+
+**Contact check** (``contact_check``): before the sweeps, a burst of quick readings at the
+bias the touchdown left on. A poor contact (noisy, intermittent) scatters far more than the
+instrument does; it is pressed ``press_mm`` further (within the positioner's overtravel limit),
+then lifted and re-seated up to ``reseats`` times, and if it is still poor it is measured and
+flagged ``poor-contact``.
+
+**LED drift** (``drift_reference``): the first good contact of each slide is its reference,
+re-measured (a short lit sweep) every ``drift_every`` contacts; each G_ph is divided by the
+intensity tracked so far (:mod:`labflow_fourpoint.drift`), ``g_ph_raw_S`` keeps what was
+measured.
 """
 
 from __future__ import annotations
@@ -12,8 +23,9 @@ from __future__ import annotations
 import contextlib
 import inspect
 import logging
+import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -34,12 +46,21 @@ from labflow.protocols import (
     MeasurementSchema,
     SourceMeter,
 )
-from labflow_fourpoint.analysis import QualityLimits, photoconductance
+from labflow_fourpoint.analysis import (
+    QualityLimits,
+    contact_spread,
+    line_fit,
+    photoconductance,
+    poor_contact,
+)
+from labflow_fourpoint.drift import LedDrift, Reference
 
 log = logging.getLogger("labflow.fourpoint")
 
-PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "dark_sweep", "led_settle",
-          "lit_sweep", "safe", "decay_in_contact", "lift")
+PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "contact_check", "dark_sweep",
+          "led_settle", "lit_sweep", "safe", "decay_in_contact", "lift")
+DRIFT_FLAG = 0.02  # LED intensity off its start by more than this is flagged in the summary
+APPROACH_MM = 1.0  # a reference is approached from this far off in -X and -Y, every time
 
 
 class FourPointParams(ContactParams):
@@ -76,6 +97,27 @@ class FourPointParams(ContactParams):
         description="wait the LEDs' off-decay while lifting and moving on (overlapped), or "
         "in contact before lifting (in_contact: the paper's sequential procedure)",
     )
+    contact_check: bool = Field(
+        True, description="judge each touchdown by a burst of quick readings before the "
+        "sweeps; a poor one is pressed further, then re-seated")
+    check_readings: int = Field(8, ge=3, le=100, description="readings in a contact check")
+    check_nplc: float = Field(0.1, ge=0.01, le=10, description="their integration, in NPLC")
+    check_max_spread: float = Field(
+        0.05, gt=0, description="relative scatter of the check's readings above which a "
+        "contact is poor")
+    check_noise_A: float = Field(
+        4e-11, gt=0, description="a good contact's reading noise in a check: scatter within "
+        "three times this is the instrument's own")
+    press_mm: float = Field(0.06, ge=0, le=0.2, description="how much further a poor contact "
+                            "is pressed (the positioner keeps its overtravel limit)")
+    reseats: int = Field(2, ge=0, le=5, description="lifts and touchdowns for a contact that "
+                         "pressing did not fix")
+    drift_reference: bool = Field(
+        True, description="track the LEDs' intensity on a reference contact per slide and "
+        "correct G_ph for it")
+    drift_every: int = Field(25, ge=1, le=100_000,
+                             description="contacts between re-measures of the reference")
+    drift_points: int = Field(5, ge=2, le=2500, description="points of a re-measure's lit sweep")
 
 
 @dataclass
@@ -83,6 +125,37 @@ class Sweep:
     voltage: np.ndarray
     current: np.ndarray
     flags: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Seat:
+    """What the contact check found and did at one contact."""
+
+    checks: int = 0
+    pressed: bool = False
+    reseats: int = 0
+    poor: bool = False
+    spread: float = math.nan  # relative scatter of the last check's readings
+    failed: str = ""  # a re-seat's touchdown that made no contact: why
+
+    @property
+    def verdict(self) -> str:
+        if not self.checks:
+            return ""
+        if self.poor:
+            return "poor"
+        return "reseated" if self.reseats else "pressed" if self.pressed else "good"
+
+
+@dataclass
+class Readings:
+    """What one contact's work in contact gave :meth:`FourPointProbe.result`."""
+
+    dark: Sweep | None
+    lit: Sweep | None
+    seat: Seat
+    contact: Contact  # the contact as it was measured (pressed or re-seated)
+    lit_s: float = math.nan  # the LEDs' lit time at the middle of the lit sweep
 
 
 async def run_sweep(meter: Any, voltages: np.ndarray, mode: str | None) -> Sweep:
@@ -110,6 +183,17 @@ class FourPointProbe(ContactEffector):
             "residual_A": FieldSpec("float", "A", "RMS residual of the photocurrent line fit"),
             "flags": FieldSpec("str", "", "comma-separated reasons the contact is suspect"),
             "contact_z_mm": FieldSpec("float", "mm", "height where the probe touched down"),
+            "contact_check": FieldSpec("str", "", "the contact check: good, pressed (fixed by "
+                                       "pressing), reseated, poor; empty when off"),
+            "contact_pressed": FieldSpec("bool", "", "a poor contact was pressed further"),
+            "contact_reseats": FieldSpec("int", "", "lifts and touchdowns to re-seat it"),
+            "check_spread": FieldSpec("float", "", "relative scatter of the last check"),
+            "g_ph_raw_S": FieldSpec("float", "S", "G_ph as measured, before the LED drift"),
+            "led_intensity": FieldSpec("float", "", "LED intensity G_ph was divided by, "
+                                       "relative to the run's first reference contact"),
+            "led_sample": FieldSpec("float", "", "intensity the reference re-measure just "
+                                    "before this contact gave (NaN: none)"),
+            "led_reference": FieldSpec("bool", "", "this contact is its slide's reference"),
         },
         arrays={
             "voltage": ArraySpec("V", "sourced voltage at each point"),
@@ -125,6 +209,14 @@ class FourPointProbe(ContactEffector):
         self.voltages = np.linspace(p.v_start, p.v_stop, p.points)
         self.limits = QualityLimits(p.noise_floor_A, p.min_r2)
         self.history: deque[dict[str, float]] = deque(maxlen=10_000)  # for `bench measure`
+        ends = (p.v_start, p.v_stop)
+        self.check_level = p.verify_bias_V if p.verify_bias_V is not None else max(ends, key=abs)
+        self.drift = LedDrift()
+        self.reference: Reference | None = None  # this slide's, once it has a good contact
+        self.since_reference = 0  # contacts since the reference was last measured
+        self.lit_total_s = 0.0  # the LEDs' lit time over this effector's life
+        self._lit_since: float | None = None
+        self._sample = math.nan  # a re-measure's intensity, for the next stored contact
 
     # -- estimates for dry runs --
 
@@ -139,6 +231,21 @@ class FourPointProbe(ContactEffector):
         return 2 * sweep + settle + params.contact_settle_s
 
     # -- one contact --
+
+    async def measure(self, film: Film, pose: Pose, index: int) -> Measurement:
+        if self.p.drift_reference and self.reference is not None and (
+                self.since_reference >= self.p.drift_every):
+            self._sample = await self._remeasure_reference()
+        if self.p.drift_reference and self.reference is None:
+            await self._approach(pose)  # it may become the reference: approach it as again
+        m = await super().measure(film, pose, index)
+        if "led_sample" in m.fields:  # stored with this contact
+            self._sample = math.nan
+        return m
+
+    async def plan_done(self, batch: str) -> None:
+        """A slide's last contact is done: the next slide takes a reference of its own."""
+        self.reference, self.since_reference = None, 0
 
     async def visit(self, film: Film, pose: Pose, index: int) -> Measurement:
         for attempt in range(self.p.contact_retries + 1):
@@ -161,14 +268,19 @@ class FourPointProbe(ContactEffector):
         try:
             await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
             lap("contact_settle")
-            if hasattr(self.light, "wait_dark"):
-                await self.light.wait_dark()  # what is left of the last contact's LED decay
+            await self._wait_dark()
             lap("dark_wait")
+            contact, seat = await self._seat(contact)
+            lap("contact_check")
+            if seat.failed:
+                return Readings(None, None, seat, contact)
             dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
             lap("dark_sweep")
             await self._lights_on()
             lap("led_settle")
+            start = self._lit_now()
             lit = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+            lit_s = 0.5 * (start + self._lit_now())
             lap("lit_sweep")
         finally:
             await self._safe_contact()
@@ -176,7 +288,107 @@ class FourPointProbe(ContactEffector):
         if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
             await self.light.wait_dark()
             lap("decay_in_contact")
-        return dark, lit
+        return Readings(dark, lit, seat, contact, lit_s)
+
+    async def _wait_dark(self) -> None:
+        if hasattr(self.light, "wait_dark"):
+            await self.light.wait_dark()  # what is left of the last contact's LED decay
+
+    # -- the contact check --
+
+    async def _seat(self, contact: Contact) -> tuple[Contact, Seat]:
+        """Check the contact; press a poor one further, then re-seat it, checking each time."""
+        seat = Seat()
+        if not self.p.contact_check:
+            return contact, seat
+        await self._check(seat)
+        press = getattr(self.motion, "press", None)
+        if seat.poor and press is not None and self.p.press_mm > 0:
+            contact = await press(contact, self.p.press_mm)
+            seat.pressed = True
+            await clocks.get().sleep(self.p.contact_settle_s)
+            await self._check(seat)
+        while seat.poor and seat.reseats < self.p.reseats:
+            await self.meter.make_safe()  # no bias on the tips while they leave the film
+            await self.motion.lift()
+            seat.reseats += 1
+            contact = await self.touchdown()
+            if not contact.ok:
+                seat.failed = contact.reason or "no contact"
+                return contact, seat
+            await clocks.get().sleep(self.p.contact_settle_s)
+            await self._check(seat)
+        return contact, seat
+
+    async def _check(self, seat: Seat) -> None:
+        """One burst of readings at the check level, judged (:func:`poor_contact`)."""
+        p = self.p
+        burst = getattr(self.meter, "burst", None)
+        if burst is not None:
+            currents = np.asarray((await burst(self.check_level, p.check_readings,
+                                               p.check_nplc)).current)
+        else:  # any source meter: the same level, read as a sweep
+            currents = np.asarray(await self.meter.sweep([self.check_level] * p.check_readings))
+        seat.checks += 1
+        seat.spread = contact_spread(currents)
+        seat.poor = poor_contact(currents, p.check_max_spread, p.check_noise_A)
+
+    # -- LED drift --
+
+    def _lit_now(self) -> float:
+        """The LEDs' lit time so far, counting the current lit spell."""
+        now = clocks.get().now()
+        return self.lit_total_s + (now - self._lit_since if self._lit_since is not None else 0.0)
+
+    async def _approach(self, pose: Pose) -> None:
+        """Come to ``pose`` from the same side each time (-X, -Y), so that a re-measure of a
+        reference lands where its first contact did, backlash and all."""
+        near = Pose(pose.x - APPROACH_MM, pose.y - APPROACH_MM, pose.theta_deg)
+        check = getattr(self.motion, "check_pose", None)
+        if check is None or check(near):
+            return  # the positioner cannot say, or the approach is out of reach: go direct
+        if getattr(self.motion, "homed", True) is False:  # a fresh or re-plugged positioner
+            await self.motion.home()
+        await self.motion.move_to(near)
+
+    async def _remeasure_reference(self) -> float:
+        """The slide's reference again, a short lit sweep: the LEDs' intensity now (NaN when
+        the re-measure could not be made or its contact is poor)."""
+        ref = self.reference
+        assert ref is not None
+        self.since_reference = 0
+        voltages = np.linspace(self.p.v_start, self.p.v_stop, self.p.drift_points)
+        try:
+            await self._approach(ref.pose)
+            await self.motion.move_to(ref.pose)
+            contact = await self.touchdown()
+            if not contact.ok:
+                await self.motion.lift()
+                return math.nan
+            try:
+                await clocks.get().sleep(self.p.contact_settle_s)
+                await self._wait_dark()
+                contact, seat = await self._seat(contact)
+                if seat.poor or seat.failed:
+                    return math.nan
+                await self._lights_on()
+                start = self._lit_now()
+                lit = await run_sweep(self.meter, voltages, self.p.sweep_mode)
+                lit_s = 0.5 * (start + self._lit_now())
+            finally:
+                await self._safe_contact()
+                await self.motion.lift()
+        except Exception as exc:  # a fault: no sample this time; the next contact recovers
+            log.warning("reference re-measure on %s failed (%s): making safe", ref.film.id, exc)
+            with contextlib.suppress(Exception):  # each step is tried; errors are logged
+                await self.make_safe()
+            return math.nan
+        ok = np.isfinite(lit.current)
+        if ok.sum() < 2 or lit.flags:
+            return math.nan
+        intensity = ref.intensity(line_fit(lit.voltage[ok], lit.current[ok])[0])
+        self.drift.add(lit_s, intensity)
+        return intensity / self.drift.origin  # relative to the run's start, as stored
 
     def contact_done(self) -> None:
         self.history.append(dict(self.timing))
@@ -200,6 +412,11 @@ class FourPointProbe(ContactEffector):
         return False
 
     async def _lights_on(self) -> None:
+        await self._switch_on()
+        if self._lit_since is None:
+            self._lit_since = clocks.get().now()
+
+    async def _switch_on(self) -> None:
         channels = self.p.channels
         if channels is None:
             if hasattr(self.light, "set_all"):
@@ -218,27 +435,91 @@ class FourPointProbe(ContactEffector):
             await self.meter.make_safe()
         finally:
             await self.light.off()
+            self._lights_out()
+
+    def _lights_out(self) -> None:
+        if self._lit_since is not None:
+            self.lit_total_s += clocks.get().now() - self._lit_since
+            self._lit_since = None
 
     def result(
         self, film: Film, index: int, pose: Pose, contact: Contact, readings: Any
     ) -> Measurement:
-        dark, lit = readings
-        z = contact.z_mm
-        fit = photoconductance(
-            dark.voltage, dark.current, lit.current, self.limits, _merge(dark.flags, lit.flags)
-        )
+        r: Readings = readings
+        seat = r.seat
+        checked = {
+            "contact_check": seat.verdict,
+            "contact_pressed": seat.pressed,
+            "contact_reseats": seat.reseats,
+            "check_spread": seat.spread,
+            "led_sample": self._sample,
+        }
+        self.since_reference += 1
+        if r.dark is None or r.lit is None:
+            reason = f"no contact: re-seat: {seat.failed}"
+            return Measurement(film.id, index, pose, "failed", False, reason, checked)
+        dark, lit = r.dark, r.lit
+        z = r.contact.z_mm
+        flags = _merge(dark.flags, lit.flags, ["poor-contact"] if seat.poor else [])
+        fit = photoconductance(dark.voltage, dark.current, lit.current, self.limits, flags)
+        fit.flags = _merge(fit.flags)  # a poor contact the fit saw too is said once
+        intensity = self.drift.at(r.lit_s) if self.p.drift_reference else 1.0
+        reference = self.p.drift_reference and fit.ok and self.reference is None
+        if reference:
+            if not self.drift.samples:  # the run's first: its intensity is 1 by definition
+                self.drift.add(r.lit_s, 1.0)
+            # In the samples' terms (relative to the run's first reference), so slides chain.
+            relative = self.drift.relative(r.lit_s)
+            self.reference = Reference(film, pose, fit.g_dark_S, fit.g_ph_S / relative)
+            self.since_reference = 0
         fields = {
-            "g_ph_S": fit.g_ph_S,
+            "g_ph_S": fit.g_ph_S / intensity,
             "g_dark_S": fit.g_dark_S,
             "r2": fit.r2,
             "residual_A": fit.residual_A,
             "flags": ",".join(fit.flags),
             "contact_z_mm": float("nan") if z is None else float(z),
+            **checked,
+            "g_ph_raw_S": fit.g_ph_S,
+            "led_intensity": intensity,
+            "led_reference": reference,
         }
         arrays = {"voltage": dark.voltage, "i_dark": dark.current, "i_light": lit.current}
         status = "measured" if fit.ok else "flagged"
         reason = "" if fit.ok else "flagged: " + ", ".join(fit.flags)
         return Measurement(film.id, index, pose, status, fit.ok, reason, fields, arrays)
+
+    # -- the run's summary --
+
+    @staticmethod
+    def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+        """``summary.json``'s contact-check counts and LED drift, from the stored rows."""
+        checked = pressed = reseated = poor = samples = 0
+        intensity: list[float] = []
+        for row in rows:
+            f = row.get("fields") or {}
+            if f.get("contact_check"):
+                checked += 1
+                pressed += bool(f.get("contact_pressed"))
+                reseated += bool(f.get("contact_reseats"))
+                poor += f["contact_check"] == "poor"
+            if _finite(f.get("led_sample")):
+                samples += 1
+            if _finite(f.get("led_intensity")):
+                intensity.append(float(f["led_intensity"]))
+        low = min(intensity, default=1.0)
+        return {
+            "contacts_checked": checked,
+            "pressed": pressed,
+            "reseated": reseated,
+            "poor_contacts_left": poor,
+            "led_drift": {
+                "reference_samples": samples,
+                "intensity_last": round(intensity[-1], 6) if intensity else None,
+                "intensity_min": round(low, 6),
+                "beyond_2pct": bool(1.0 - low > DRIFT_FLAG),
+            },
+        }
 
     # -- safety --
 
@@ -257,6 +538,10 @@ class FourPointProbe(ContactEffector):
                 problems.append(f"{name}: {exc}")
         if problems:
             raise RuntimeError("; ".join(problems))
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
 
 
 def _takes(fn: Any, name: str) -> bool:

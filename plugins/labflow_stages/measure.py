@@ -4,7 +4,8 @@ Before touchdown each pose is checked with the core contact check against its fi
 and the contacts already accepted on that film; a pose that fails is never touched and is
 stored as skipped with its reason. Targets with a committed measurement (a resumed run) are
 skipped without moving. :class:`~labflow.protocols.Unplaced` items (contacts asked for that no
-pose fitted) are kept with the batch's targets, so ``summary.json`` counts them.
+pose fitted) are kept with the batch's targets, so ``summary.json`` counts them. After a
+plan's last target, an effector with ``plan_done(batch)`` hears that its slide is done.
 """
 
 from __future__ import annotations
@@ -119,6 +120,9 @@ class MeasureStage:
                 m = await ctx.effector.measure(film, target.pose, target.index)
             await ctx.record(plan.batch, m)
             await emit(m)
+        done_hook = getattr(ctx.effector, "plan_done", None)
+        if done_hook is not None:  # an effector that keeps per-slide state (a reference)
+            await done_hook(plan.batch)
         # The slide is done: let its films (regions, crops) go, or a campaign grows per slide.
         for key in [key for key in films if key[0] == plan.batch]:
             del films[key]

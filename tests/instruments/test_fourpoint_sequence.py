@@ -24,8 +24,13 @@ class Photoconductor:
     def __init__(self, log: list[str], light: Recorder) -> None:
         self.log, self.light = log, light
         self.level, self.sweep, self.mode, self.output = 0.0, {}, "FIX", False
+        self.count = 1  # :TRIG:COUN, readings per :READ? at a fixed level
 
-    def __call__(self, line: str) -> str | None:
+    def __call__(self, message: str) -> str | None:
+        answers = [a for a in map(self.command, message.split(";")) if a is not None]
+        return ";".join(answers) if answers else None
+
+    def command(self, line: str) -> str | None:
         head, _, arg = line.partition(" ")
         if head == "*IDN?":
             return "KEITHLEY INSTRUMENTS INC.,MODEL 2400,1,C30"
@@ -39,6 +44,8 @@ class Photoconductor:
             self.level = float(arg)
         elif head == ":SOUR:VOLT:MODE":
             self.mode = arg
+        elif head == ":TRIG:COUN":
+            self.count = int(arg)
         elif head in (":SOUR:VOLT:STAR", ":SOUR:VOLT:STOP", ":SOUR:SWE:POIN"):
             self.sweep[head] = float(arg)
         elif head == ":OUTP":
@@ -50,7 +57,7 @@ class Photoconductor:
             if self.mode == "SWE":
                 vs = np.linspace(self.sweep[":SOUR:VOLT:STAR"], self.sweep[":SOUR:VOLT:STOP"], n)
             else:
-                vs = np.array([self.level])
+                vs = np.full(self.count, self.level)
             g = G_DARK + (G_PH if self.light.lit else 0.0)
             return ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
         return None

@@ -29,7 +29,10 @@ devices:
 effector:
   plugin: fourpoint
   devices: {motion: motion, meter: meter, light: light}
-  params: {v_start: -40, v_stop: 40, points: 40}
+  # Each touchdown is checked before the sweeps (a poor contact is pressed further, then
+  # re-seated); the LEDs' intensity is tracked on a reference contact per slide and G_ph is
+  # corrected for it (docs/instruments.md, "Contact check" and "LED drift").
+  params: {v_start: -40, v_stop: 40, points: 40, contact_check: true, drift_reference: true}
 layout:
   # 5 x 7 drops at 10 mm pitch around the slide centre (60, 45) mm, iodide fraction x
   # running from 0 (MAPbBr3) to 1 (MAPbI3) along the array.

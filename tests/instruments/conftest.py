@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import threading
 import tty
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))  # for sim_helpers
 
 Responder = Callable[[str], "str | None"]
 

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # The JSON's keys, as DESIGN.md section 5 fixes them.
 KEYS = {"contacts", "placement_median_mm", "placement_p95_mm", "placement_max_mm",
         "yaw_p95_deg", "truly_valid_rate", "off_film", "overtravel_p01_mm", "overtravel_p99_mm",
-        "poor_rate", "g_ph_error_median", "per_hour"}
+        "poor_rate", "g_ph_error_median", "per_hour"} | {"poor_left_rate"}  # and one more
 
 
 def line(film="A1", pose=0, intended=(0.0, 0.0, 0.0), actual=(0.0, 0.0, 0.0),
@@ -135,9 +135,22 @@ def test_a_column_from_hand_made_lines():
         "overtravel_p01_mm": 0.05 + 0.03 * 0.01,
         "overtravel_p99_mm": 0.07 + 0.97 * 0.03,
         "poor_rate": 0.25,
+        "poor_left_rate": 0.25,  # the poor touchdown was its measurement's only one
         "g_ph_error_median": 0.02,
         "per_hour": 120.5,
     })
+
+
+def test_a_reseat_that_made_a_good_contact_leaves_no_poor_one():
+    # One measurement, two touchdowns at its pose: poor and lifted, then re-seated good.
+    lines = [line(intended=(1, 0, 0), offset=(1, 0), poor=True),
+             line(intended=(1, 0, 0), offset=(1, 0))]
+    got = column(lines, [row(1, 0, g_ph=1e-8)], {("0", "A1"): (0.0, 0.0)},
+                 lambda s, p: 1e-8, 100.0)
+    assert (got["poor_rate"], got["poor_left_rate"]) == (0.5, 0.0)
+    flipped = column(lines[::-1], [row(1, 0, g_ph=1e-8)], {("0", "A1"): (0.0, 0.0)},
+                     lambda s, p: 1e-8, 100.0)
+    assert flipped["poor_left_rate"] == 1.0  # measured through the poor one
 
 
 def test_a_column_matches_each_slides_lines_to_that_slides_films():

@@ -18,6 +18,8 @@ hand-made inputs):
   (from its stored region), so calibration, registration, segmentation and mechanics all count;
 * yaw error: ``actual`` yaw - ``intended`` yaw, as an undirected line's angle (within +-90 deg);
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
+* poor contacts: per touchdown (``poor`` when the probe lifted), and left after re-seat: per
+  measurement, its last touchdown's;
 * G_ph error: each valid measurement's ``g_ph_S`` against the truth's G_ph along the line the
   tips really touched (its last touchdown's ``actual`` pose), relative.
 
@@ -59,6 +61,7 @@ ROWS = [  # table label, JSON key (DESIGN.md section 5)
     ("overtravel p1 mm", "overtravel_p01_mm"),
     ("overtravel p99 mm", "overtravel_p99_mm"),
     ("poor contacts, share", "poor_rate"),
+    ("poor contacts left after re-seat, share of measurements", "poor_left_rate"),
     ("G_ph error vs truth along the actual line, median", "g_ph_error_median"),
     ("measurements per hour (simulated)", "per_hour"),
 ]
@@ -157,6 +160,18 @@ def g_ph_errors(contacts: Sequence[Contact], made_for: Sequence[Row | None],
     return out
 
 
+def poor_left(contacts: Sequence[Contact], made_for: Sequence[Row | None]) -> float | None:
+    """The share of touched measurements whose last touchdown (a re-seat replaces the first)
+    was still poor when the probe lifted: measured through a poor contact."""
+    last: dict[int, Contact] = {}
+    for c, row in zip(contacts, made_for, strict=True):
+        if row is not None:
+            last[id(row)] = c
+    if not last:
+        return None
+    return round(sum(bool(c["poor"]) for c in last.values()) / len(last), 6)
+
+
 def _stat(values: Sequence[float], q: float | None = None, *, largest: bool = False
           ) -> float | None:
     """Median (q None), the q-th percentile, or the largest value; None when there is none."""
@@ -193,6 +208,7 @@ def column(contacts: Sequence[Contact], rows: Sequence[Row],
         "overtravel_p01_mm": _stat(overtravel, 1),
         "overtravel_p99_mm": _stat(overtravel, 99),
         "poor_rate": round(sum(bool(c["poor"]) for c in contacts) / n, 6) if n else None,
+        "poor_left_rate": poor_left(contacts, made_for),
         "g_ph_error_median": _stat(g_ph_errors(contacts, made_for, truth_along)),
         "per_hour": round(float(per_hour), 2),
     }

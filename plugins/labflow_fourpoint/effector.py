@@ -118,6 +118,9 @@ class FourPointParams(ContactParams):
     drift_every: int = Field(25, ge=1, le=100_000,
                              description="contacts between re-measures of the reference")
     drift_points: int = Field(5, ge=2, le=2500, description="points of a re-measure's lit sweep")
+    drift_settle_s: float = Field(
+        1.0, ge=0, le=60, description="extra wait under the LEDs before a re-measure's sweep: "
+        "its few points must see the light fully risen, or the rise reads as a loss")
 
 
 @dataclass
@@ -223,12 +226,18 @@ class FourPointProbe(ContactEffector):
     @classmethod
     def estimate_in_contact_s(cls, graph: Any, params: Any) -> float | None:
         """Two sweeps (the meter's estimate), the LEDs' settle (the board's) and the contact
-        settle."""
+        settle; the contact check's burst, and a share of the reference's re-measure (its
+        short lit sweep and the LEDs' settle, once in ``drift_every`` contacts)."""
         sweep = device_estimate(graph, "meter", "estimate_sweep_s", params.points)
         settle = device_estimate(graph, "light", "estimate_settle_s")
-        if sweep is None or settle is None:
+        short = device_estimate(graph, "meter", "estimate_sweep_s", params.drift_points)
+        if sweep is None or settle is None or short is None:
             return None
-        return 2 * sweep + settle + params.contact_settle_s
+        check = params.check_readings * (2 * params.check_nplc / 50 + 0.007)  # 50 Hz, sent
+        drift = ((settle + params.drift_settle_s + short) / params.drift_every
+                 if params.drift_reference else 0.0)
+        return (2 * sweep + settle + params.contact_settle_s
+                + (check if params.contact_check else 0.0) + drift)
 
     # -- one contact --
 
@@ -236,8 +245,6 @@ class FourPointProbe(ContactEffector):
         if self.p.drift_reference and self.reference is not None and (
                 self.since_reference >= self.p.drift_every):
             self._sample = await self._remeasure_reference()
-        if self.p.drift_reference and self.reference is None:
-            await self._approach(pose)  # it may become the reference: approach it as again
         m = await super().measure(film, pose, index)
         if "led_sample" in m.fields:  # stored with this contact
             self._sample = math.nan
@@ -250,6 +257,8 @@ class FourPointProbe(ContactEffector):
     async def visit(self, film: Film, pose: Pose, index: int) -> Measurement:
         for attempt in range(self.p.contact_retries + 1):
             try:
+                if self.p.drift_reference and self.reference is None:
+                    await self._approach(pose)  # it may become the reference: come as again
                 return await super().visit(film, pose, index)
             except Exception as exc:
                 # A device fault mid-contact (a USB disconnect leaves the robot's position
@@ -372,6 +381,7 @@ class FourPointProbe(ContactEffector):
                 if seat.poor or seat.failed:
                     return math.nan
                 await self._lights_on()
+                await clocks.get().sleep(self.p.drift_settle_s)
                 start = self._lit_now()
                 lit = await run_sweep(self.meter, voltages, self.p.sweep_mode)
                 lit_s = 0.5 * (start + self._lit_now())

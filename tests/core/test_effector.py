@@ -47,13 +47,15 @@ def test_the_dry_run_estimate_is_the_devices_own():
     text = (ROOT / "recipes" / "probe-smoke.yaml").read_text()
     model = MotionModel()  # the Marlin's defaults
     reading = 2 * 1.0 / 50 + 0.25 + 0.002  # the Keithley's at its defaults (50 Hz, autozero)
+    check = 8 * (2 * 0.1 / 50 + 0.007)  # the contact check's burst of 8 at 0.1 NPLC
+    drift = (1.0 + 1.0 + 5 * reading) / 25  # the reference's re-measure, once in 25 contacts
     expected = (2 * 40 * reading + 1.0 + 0.3 + model.move_time(Pose(0, 0, 0), Pose(5, 0, 20))
-                + 2 * model.z_time(3.0 - 1.0))
+                + 2 * model.z_time(3.0 - 1.0) + check + drift)
     assert _estimate(text) == pytest.approx(expected, rel=1e-12)
     # The meter's own params change its part, and nothing else.
     slower = text.replace("mode: buffered}", "mode: buffered, nplc: 2}")
     assert _estimate(slower) == pytest.approx(
-        expected + 2 * 40 * 2 * 1.0 / 50, rel=1e-12)
+        expected + (2 * 40 + 5 / 25) * 2 * 1.0 / 50, rel=1e-12)
     # The Marlin's travel height changes the touchdown's part.
     higher = text.replace("surface_z_mm: 1.0}", "surface_z_mm: 1.0, travel_z_mm: 5.0}")
     assert _estimate(higher) == pytest.approx(

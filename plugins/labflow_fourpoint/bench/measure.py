@@ -20,9 +20,10 @@ from labflow.tables import format_table
 
 PHASES = [
     ("move", "move"),
-    ("touchdown (with contact check)", "touchdown"),
+    ("touchdown (with current verify)", "touchdown"),
     ("contact settle", "contact_settle"),
     ("LED decay left to wait", "dark_wait"),
+    ("contact check (a burst of readings)", "contact_check"),
     ("dark sweep", "dark_sweep"),
     ("LED settle", "led_settle"),
     ("lit sweep", "lit_sweep"),

@@ -265,3 +265,32 @@ def test_home_on_open_starts_the_run_from_a_known_position():
     plain_homed, homed, where = results
     assert not plain_homed and homed
     assert abs(where.x) < 1e-6 and abs(where.y) < 1e-6
+
+
+def test_press_goes_further_but_never_past_the_overtravel_limit():
+    """Marlin.press: a made contact pressed deeper, as the gantry's truth measures it, and
+    clipped at the touchdown's surface minus MAX_OVERTRAVEL_MM however far it is asked."""
+
+    async def main(sim: Any, marlin: Marlin) -> None:
+        pose = Pose(*sim.slide.films[4].center, 20.0)
+        tips = sim.head.tip_positions(marlin.command_for(pose))
+        marlin.params.surface_z_mm = float(sim.gantry.surface_at(tips).max())  # exact here
+        await marlin.move_to(pose)
+        contact = await marlin.touchdown()
+        assert contact.ok
+        depths = [sim.gantry.probe().overtravel_mm]
+        pressed = await marlin.press(contact, 0.06)
+        depths.append(sim.gantry.probe().overtravel_mm)
+        deepest = await marlin.press(pressed, 5.0)
+        depths.append(sim.gantry.probe().overtravel_mm)
+        again = await marlin.press(deepest, 0.06)  # at the limit already: stays
+        depths.append(sim.gantry.probe().overtravel_mm)
+        await marlin.lift()
+        assert depths[0] == pytest.approx(0.05, abs=0.002)
+        assert depths[1] == pytest.approx(0.11, abs=0.002)
+        assert depths[2] == pytest.approx(MAX_OVERTRAVEL_MM, abs=0.002)
+        assert depths[3] == pytest.approx(depths[2], abs=1e-9) and again.z_mm == deepest.z_mm
+        assert deepest.z_mm == pytest.approx(contact.surface_mm - MAX_OVERTRAVEL_MM)
+        assert not [e for e in sim.events("overtravel")]  # nothing was damaged
+
+    with_lab(main, surface_z_mm=1.0)

@@ -256,3 +256,36 @@ def test_the_source_is_logged_for_the_make_safe_order(run_lab, visa):
 
     assert run_lab(body) == [(False, 10.0), (True, 10.0), (True, 0.0), (False, 0.0)]
 
+
+
+def test_the_drivers_burst_reads_quickly_at_one_level_and_restores_its_settings(run_lab, place):
+    """keithley2400.burst: n readings at a held level in one :READ?, no source delay, then
+    the configured delay, integration and trigger count again (the fourpoint contact check)."""
+    from labflow_keithley.driver import Keithley2400
+
+    async def body(lab):
+        place(lab)
+        meter = Keithley2400(lab.addresses["keithley"])
+        await meter.open()
+        try:
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            burst = await meter.burst(-40.0, 8, 0.1)
+            elapsed = loop.time() - t0
+            settings = [await asyncio.to_thread(meter._inst.query, q) for q in
+                        (":SOUR:DEL?", ":SENS:CURR:NPLC?", ":TRIG:COUN?", ":SOUR:VOLT:MODE?")]
+            sweep = await meter.iv(np.linspace(-40, 40, 5))
+        finally:
+            await meter.close()
+        return burst, elapsed, settings, sweep, lab.config.keithley
+
+    burst, elapsed, settings, sweep, config = run_lab(body)
+    assert len(burst.current) == 8 and np.all(burst.voltage == -40.0)
+    assert np.all(burst.current < 0) and np.std(burst.current) < 0.01 * abs(burst.current.mean())
+    # Two messages, one query: its round trip, 8 quick readings and their transfer back.
+    per_reading = 2 * 0.1 / 60 + config.reading_overhead_s + config.reading_transfer_s
+    assert elapsed == pytest.approx(2 * config.message_s + config.round_trip_s
+                                    + 8 * per_reading, abs=0.005)
+    assert [float(settings[0]), float(settings[1]), int(settings[2])] == [0.25, 1.0, 1]
+    assert settings[3].strip() == "FIX"
+    assert len(sweep.current) == 5  # a sweep after it is a sweep again

@@ -24,13 +24,14 @@ devices:
           leds: {corrupt: 0.01, direction: from_device}
         events:
           # Triggered by the device's Nth line or message, so that they act early enough
-          # for a small slide too. The source meter hears 31 messages per contact (15 on
+          # for a small slide too. The source meter hears 34 messages per contact (15 on
           # open): message 17 is the first contact's touchdown check, and the reading run
-          # after message 209 is the seventh contact's dark sweep.
+          # after message 227 is the seventh contact's dark sweep (after its touchdown check
+          # and its contact check).
           - {device: marlin, kind: corrupt, on_command: 40, direction: from_device}
           - {device: keithley, kind: timeout, on_command: 17}
           - {device: marlin, kind: disconnect, on_command: 120, duration_s: 2}
-          - {device: keithley, kind: compliance, on_command: 209}
+          - {device: keithley, kind: compliance, on_command: 227}
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}

@@ -139,6 +139,7 @@ class Seat:
     reseats: int = 0
     poor: bool = False
     spread: float = math.nan  # relative scatter of the last check's readings
+    flags: list[str] = field(default_factory=list)  # the meter's (overflow, compliance)
     failed: str = ""  # a re-seat's touchdown that made no contact: why
 
     @property
@@ -334,8 +335,9 @@ class FourPointProbe(ContactEffector):
         p = self.p
         burst = getattr(self.meter, "burst", None)
         if burst is not None:
-            currents = np.asarray((await burst(self.check_level, p.check_readings,
-                                               p.check_nplc)).current)
+            readings = await burst(self.check_level, p.check_readings, p.check_nplc)
+            currents = np.asarray(readings.current)
+            seat.flags = _merge(seat.flags, list(getattr(readings, "flags", [])))
         else:  # any source meter: the same level, read as a sweep
             currents = np.asarray(await self.meter.sweep([self.check_level] * p.check_readings))
         seat.checks += 1
@@ -470,7 +472,8 @@ class FourPointProbe(ContactEffector):
             return Measurement(film.id, index, pose, "failed", False, reason, checked)
         dark, lit = r.dark, r.lit
         z = r.contact.z_mm
-        flags = _merge(dark.flags, lit.flags, ["poor-contact"] if seat.poor else [])
+        # What the meter said during the check counts as if it had said it in a sweep.
+        flags = _merge(seat.flags, dark.flags, lit.flags, ["poor-contact"] if seat.poor else [])
         fit = photoconductance(dark.voltage, dark.current, lit.current, self.limits, flags)
         fit.flags = _merge(fit.flags)  # a poor contact the fit saw too is said once
         intensity = self.drift.at(r.lit_s) if self.p.drift_reference else 1.0

@@ -380,7 +380,7 @@ class FourPointProbe(ContactEffector):
                 await clocks.get().sleep(self.p.contact_settle_s)
                 await self._wait_dark()
                 contact, seat = await self._seat(contact)
-                if seat.poor or seat.failed:
+                if seat.poor or seat.failed or seat.flags:
                     return math.nan
                 await self._lights_on()
                 await clocks.get().sleep(self.p.drift_settle_s)

@@ -354,6 +354,10 @@ class Engine:
             "reasons": self.store.reasons(),
             **self.store.slide_records(),  # e.g. each slide's registration on the bed
         }
+        summarize = getattr(self.effector, "summarize", None)
+        if summarize is not None:  # the effector's own counts, from every stored measurement
+            extra = summarize(self.store.measurements())
+            summary.update({k: v for k, v in extra.items() if k not in summary})
         if error:
             summary["error"] = error
         if self.hub.detached:

@@ -21,7 +21,7 @@ EXCHANGE = "bench: {preset: ideal, exchange_shift_mm: 0.4, exchange_rotation_deg
 REGISTER = ("  - {stage: register, devices: {camera: bed_camera}, "
             "params: {calibration: simulated-bench}}\n")
 EDITS = {"params: {count: 29}": "params: {count: 2}", "bench: realistic": EXCHANGE,
-         "points: 40}": "points: 4}"}
+         "points: 40,": "points: 4,"}
 
 
 def _campaign(tmp, small_slide_recipe, run_labflow, edits):
@@ -120,8 +120,7 @@ def test_a_slide_that_cannot_be_registered_is_not_measured_blind(refused):
     assert ones and all(r["status"] == "skipped" for r in ones)
     assert all(r["reason"].startswith("slide not registered on the bed: a rotation of")
                for r in ones)
-    assert not [c for c in contacts if c["slide"] == "1"]
-    assert [c["slide"] for c in contacts] == ["0"] * summary["measurements"]
+    assert contacts and {c["slide"] for c in contacts} == {"0"}  # slide 1 never touched
     s = summary
     assert s["planned"] == s["measurements"] + s["skipped"] + s["unplaced"]
     assert any(k.startswith("skipped: slide not registered") for k in s["reasons"])

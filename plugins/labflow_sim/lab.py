@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from labflow import clock
 from labflow.errors import UsageError
-from labflow_sim import contact
+from labflow_sim import bedmarks, contact
 from labflow_sim.config import SimConfig, load_sim_config
 from labflow_sim.faults import FaultPlan
 from labflow_sim.gantry import Gantry
@@ -145,6 +145,7 @@ class SimLab:
                              cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm, self.bench,
                              on_contact=self._contact_truth)
         self.faults = FaultPlan(cfg.faults, self.truth, seed)
+        self.bed_marks = bedmarks.install(self)  # the tips and the fiducial plate, seen
 
         marlin_port = self._port("marlin")
         self.marlin = MarlinSim(cfg.marlin, self.gantry, marlin_port.write_line,

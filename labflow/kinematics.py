@@ -125,3 +125,98 @@ class PivotArm:
         return np.column_stack(
             [p[:, 0] - self.r0 * np.sin(t), p[:, 1] - self.r0 + self.r0 * np.cos(t), p[:, 2]]
         )
+
+
+# The fitted arm model's fields: name -> (unit, meaning); ``ArmModel.as_dict`` writes these.
+ARM_FIELDS: dict[str, tuple[str, str]] = {
+    "x_scale_pct": ("%", "true X travel per commanded mm, minus 1"),
+    "y_scale_pct": ("%", "true Y travel per commanded mm, minus 1"),
+    "xy_skew_deg": ("deg", "the Y axis tilted towards +X"),
+    "backlash_x_mm": ("mm", "X lost motion after a move towards -"),
+    "backlash_y_mm": ("mm", "Y lost motion after a move towards -"),
+    "arm_length_error_mm": ("mm", "true arm length minus the nominal r0"),
+    "yaw_zero_deg": ("deg", "true yaw minus the commanded yaw"),
+    "contact_line_offset_mm": ("mm", "contact line midpoint sideways of the arm's end"),
+}
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """A gantry and yaw arm as they really are: the :class:`PivotArm` with its errors.
+
+    The carriage moves ``A (command + lag)``: X and Y scaled, the Y axis tilted by the skew,
+    and ``lag`` the backlash an axis trails its command by after a move towards -. The
+    pivot sits ``r0`` (nominal, +Y) from the carriage; the arm is ``r0 + arm_length_error``
+    long at the commanded yaw plus ``yaw_zero``, and the contact line's midpoint sits
+    ``contact_line_offset`` along the line from the arm's end. All zero: the ``PivotArm``.
+    """
+
+    r0: float
+    x_scale_pct: float = 0.0
+    y_scale_pct: float = 0.0
+    xy_skew_deg: float = 0.0
+    backlash_x_mm: float = 0.0
+    backlash_y_mm: float = 0.0
+    arm_length_error_mm: float = 0.0
+    yaw_zero_deg: float = 0.0
+    contact_line_offset_mm: float = 0.0
+
+    @property
+    def axes(self) -> np.ndarray:
+        """The carriage's 2x2 map from commanded to true X, Y."""
+        a = math.radians(self.xy_skew_deg)
+        sx, sy = 1 + self.x_scale_pct / 100, 1 + self.y_scale_pct / 100
+        return np.array([[sx, math.sin(a) * sy], [0.0, math.cos(a) * sy]])
+
+    @property
+    def backlash(self) -> np.ndarray:
+        return np.array([self.backlash_x_mm, self.backlash_y_mm])
+
+    def contacts(self, commands: np.ndarray, lag: np.ndarray | None = None) -> np.ndarray:
+        """True contact poses (n, 3) for machine commands (n, 3: X, Y, yaw) and lags (n, 2)."""
+        c = np.atleast_2d(np.asarray(commands, float))
+        lag = np.zeros((len(c), 2)) if lag is None else np.atleast_2d(lag)
+        carriage = (c[:, :2] + lag) @ self.axes.T
+        t = np.radians(c[:, 2] + self.yaw_zero_deg)
+        r, off = self.r0 + self.arm_length_error_mm, self.contact_line_offset_mm
+        return np.column_stack([
+            carriage[:, 0] + r * np.sin(t) + off * np.cos(t),
+            carriage[:, 1] + self.r0 - r * np.cos(t) + off * np.sin(t),
+            c[:, 2] + self.yaw_zero_deg,
+        ])
+
+    def contact_for(self, command: Pose, lag: tuple[float, float] = (0.0, 0.0)) -> Pose:
+        """The contact pose an XY/yaw command makes, the axes trailing by ``lag``."""
+        return Pose(*self.contacts(np.array([command.as_list()]), np.array([lag]))[0])
+
+    def command_for(self, contact: Pose) -> Pose:
+        """The XY/yaw command (before backlash) whose carriage puts the contact at ``contact``."""
+        t = math.radians(contact.theta_deg)
+        r, off = self.r0 + self.arm_length_error_mm, self.contact_line_offset_mm
+        carriage = np.array([contact.x - r * math.sin(t) - off * math.cos(t),
+                             contact.y - self.r0 + r * math.cos(t) - off * math.sin(t)])
+        x, y = np.linalg.solve(self.axes, carriage)
+        return Pose(float(x), float(y), contact.theta_deg - self.yaw_zero_deg)
+
+    def approach(self, target: float, current: float, axis: int) -> tuple[float, float]:
+        """The command on one axis that ends at ``target`` despite backlash, from ``current``,
+        and the lag it leaves: ahead of us it is reached moving +, with no lag; otherwise by
+        moving - to ``target - backlash``, so the carriage trails to the target."""
+        b = float(self.backlash[axis])
+        if target > current + 1e-3 or b <= 0:
+            return target, 0.0
+        return target - b, b
+
+    def as_dict(self) -> dict[str, float]:
+        return {"r0_mm": self.r0, **{name: float(getattr(self, name)) for name in ARM_FIELDS}}
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> ArmModel:
+        """From :meth:`as_dict`'s form; a missing error is 0, an unknown name a ValueError."""
+        unknown = set(doc) - set(ARM_FIELDS) - {"r0_mm", "sd", "units"}
+        if unknown:
+            raise ValueError(f"unknown kinematics field(s): {', '.join(sorted(unknown))}")
+        values = {name: float(doc.get(name, 0.0)) for name in ARM_FIELDS}
+        if not all(math.isfinite(v) for v in values.values()):
+            raise ValueError("kinematics values must be finite numbers")
+        return cls(float(doc["r0_mm"]), **values)

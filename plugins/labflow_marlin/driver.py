@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from labflow import clock
 from labflow.errors import tries
 from labflow.geometry import Pose
-from labflow.kinematics import AxisLimits, MotionModel, PivotArm, trapezoid_time
+from labflow.kinematics import ArmModel, AxisLimits, MotionModel, PivotArm, trapezoid_time
 from labflow.protocols import Contact
 from labflow_marlin import gcode
 from labflow_marlin.link import MarlinDisconnected, MarlinError, MarlinLink, MarlinTimeout
@@ -96,6 +96,9 @@ class MarlinParams(BaseModel):
     yaw_axis: Literal["A", "B", "C", "E"] = Field("A", description="G-code letter of yaw")
     envelope: Envelope = Field(default_factory=Envelope)
     r0_mm: float = Field(25.0, ge=0, description="arm length from yaw pivot to contact point")
+    kinematics: str | None = Field(
+        None, description="a calibration file whose 'kinematics' section (labflow calibrate "
+        "--auto) corrects the arm and the axes, with backlash compensation")
     xy_speed_mm_s: float = Field(100.0, gt=0)
     xy_accel_mm_s2: float = Field(500.0, gt=0)
     z_speed_mm_s: float = Field(10.0, gt=0)
@@ -163,6 +166,8 @@ class Marlin:
         self.params = p = MarlinParams(**params)
         self.motion_model = motion_model(p)
         self.arm = PivotArm(p.r0_mm)
+        self.kinematics = load_kinematics(p.kinematics, p.r0_mm) if p.kinematics else None
+        self._lag = (0.0, 0.0)  # how far X, Y trail their command (the model's backlash)
         self.policy = TouchPolicy(
             clearance_mm=p.clearance_mm, overtravel_mm=p.overtravel_mm,
             fast_mm_s=p.z_speed_mm_s, slow_mm_s=p.z_slow_mm_s, retries=p.contact_retries,
@@ -442,24 +447,54 @@ class Marlin:
     async def where(self) -> dict[str, float]:
         """Ask the controller (``M114``): gantry x, y, z, yaw and the contact point's x, y."""
         position = await self._query_position()  # 0.01 mm resolution: for display only
-        contact = self.arm.contact_for(Pose(position["x"], position["y"], position["yaw"]))
+        contact = self._contact_of(Pose(position["x"], position["y"], position["yaw"]))
         return {**position, "contact_x": contact.x, "contact_y": contact.y}
 
     async def position(self) -> Pose:
         """The contact point's pose, from the last known gantry position."""
         c = self._require_homed()
-        return self.arm.contact_for(Pose(c["x"], c["y"], c["yaw"]))
+        return self._contact_of(Pose(c["x"], c["y"], c["yaw"]))
+
+    def set_kinematics(self, model: ArmModel | None) -> None:
+        """Correct moves with ``model`` (a fitted arm), or with the nominal arm (None)."""
+        if model is not None and abs(model.r0 - self.params.r0_mm) > 1e-6:
+            raise MarlinError(f"the arm model is for r0 {model.r0:g} mm, this robot's is "
+                              f"{self.params.r0_mm:g} mm")
+        self.kinematics = model
+
+    def _contact_of(self, command: Pose) -> Pose:
+        if self.kinematics is None:
+            return self.arm.contact_for(command)
+        return self.kinematics.contact_for(command, self._lag)
 
     def command_for(self, pose: Pose) -> Pose:
-        """The gantry XY/yaw that puts the contact point at ``pose``."""
+        """The gantry XY/yaw that puts the contact point at ``pose`` (before backlash)."""
+        if self.kinematics is not None:
+            return self.kinematics.command_for(pose)
         return self.arm.command_for(pose)
 
+    def _compensated(self, cmd: Pose) -> tuple[dict[str, float], tuple[float, float]]:
+        """The G1 target for ``cmd`` from the last command, backlash taken up by approaching
+        from the side the model knows, and the lag each axis is left with."""
+        target = {"x": cmd.x, "y": cmd.y, "yaw": cmd.theta_deg}
+        if self.kinematics is None:
+            return target, self._lag
+        here = self._require_homed()
+        (x, lag_x), (y, lag_y) = (self.kinematics.approach(target[a], here[a], k)
+                                  for k, a in enumerate(("x", "y")))
+        return {**target, "x": x, "y": y}, (lag_x, lag_y)
+
     def check_pose(self, pose: Pose) -> str:
-        """'' if the contact pose can be reached, else why not (no I/O)."""
+        """'' if the contact pose can be reached, else why not (no I/O). With an arm model the
+        command must stay inside from either side, backlash taken up or not."""
         if not pose.is_finite():
             return f"pose {pose} is not finite"
         cmd = self.command_for(pose)
-        return self.params.envelope.violation(x=cmd.x, y=cmd.y, yaw=cmd.theta_deg)
+        problem = self.params.envelope.violation(x=cmd.x, y=cmd.y, yaw=cmd.theta_deg)
+        if problem or self.kinematics is None:
+            return problem
+        b = self.kinematics.backlash
+        return self.params.envelope.violation(x=cmd.x - b[0], y=cmd.y - b[1])
 
     async def move_to(self, pose: Pose) -> None:
         """Put the contact point at ``pose``: lift if low, then one XY+yaw move and M400."""
@@ -473,9 +508,11 @@ class Marlin:
             try:
                 await self._ensure_homed()
                 await self._lift_to_travel()
+                target, lag = self._compensated(cmd)
+                self._check(**target)  # the command really sent, backlash included
                 self._settled = False
-                await self._move({"x": cmd.x, "y": cmd.y, "yaw": cmd.theta_deg},
-                                 self.params.xy_speed_mm_s)
+                await self._move(target, self.params.xy_speed_mm_s)
+                self._lag = lag
                 self._settled = True
                 return
             except ReconnectFailed:
@@ -589,6 +626,26 @@ class Marlin:
         link = self._link
         if link is not None and link.alive and link.in_flight:
             await self.emergency_stop()
+
+
+def load_kinematics(path: str, r0_mm: float) -> ArmModel:
+    """The arm model in a calibration file's ``kinematics`` section (one line if wrong)."""
+    from labflow.errors import UsageError
+    from labflow.userfiles import read_yaml
+
+    doc, _ = read_yaml(path, "calibration file")
+    section = doc.get("kinematics") if isinstance(doc, dict) else None
+    if not isinstance(section, dict):
+        raise UsageError(f"{path}: no 'kinematics' section (write one with labflow calibrate "
+                         "--auto)")
+    try:
+        model = ArmModel.from_dict(section)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UsageError(f"{path}: damaged kinematics section ({exc})") from None
+    if abs(model.r0 - r0_mm) > 1e-6:
+        raise UsageError(f"{path}: its arm model is for r0 {model.r0:g} mm, the robot's r0_mm "
+                         f"is {r0_mm:g}")
+    return model
 
 
 def _refusal(reply: list[str]) -> str:

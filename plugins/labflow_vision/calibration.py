@@ -307,6 +307,7 @@ class Calibration:
     robot_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     report: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    kinematics: dict[str, Any] | None = None  # the arm model of ``calibrate --auto``
 
     def __post_init__(self) -> None:
         self._inverse = np.linalg.inv(self.homography)
@@ -359,6 +360,7 @@ class Calibration:
                                                     "smoothing": self.mesh.smoothing},
             "pairs": {"image_px": self.image_px.tolist(), "robot_mm": self.robot_mm.tolist()},
             "report": self.report,
+            **({"kinematics": self.kinematics} if self.kinematics else {}),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -404,8 +406,13 @@ class Calibration:
             # Rebuilt from the pairs exactly as it was fitted.
             pred = apply_homography(H, intr.undistort(image_px) if intr else image_px)
             mesh = meshes.ResidualMesh(pred, robot_mm - pred, float(doc["mesh"]["smoothing"]))
+        kinematics = doc.get("kinematics")
+        if kinematics is not None:
+            from labflow.kinematics import ArmModel
+
+            ArmModel.from_dict(kinematics)  # a damaged section fails here, not at a move
         return cls(tuple(doc["image_size"]), H, intr, mesh, image_px, robot_mm,
-                   dict(doc.get("report") or {}), source)
+                   dict(doc.get("report") or {}), source, kinematics)
 
 
 def calibrate(image_px: np.ndarray, robot_mm: np.ndarray, size: tuple[int, int],

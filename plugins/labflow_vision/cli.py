@@ -56,14 +56,26 @@ class CalibrateCommand:
     help = "fit a camera-to-robot calibration from checkerboards and taught point pairs"
 
     def configure(self, p: argparse.ArgumentParser) -> None:
-        p.add_argument("--pairs", required=True, metavar="FILE",
+        p.add_argument("--auto", action="store_true",
+                       help="no taught pairs: the bed camera sights the probe's tips on a "
+                            "recipe's devices and fits the camera map and the arm's errors")
+        p.add_argument("--recipe", metavar="RECIPE",
+                       help="with --auto: the recipe whose devices to use")
+        p.add_argument("--camera", metavar="DEVICE",
+                       help="with --auto: the bed camera device (default bed_camera)")
+        p.add_argument("--motion", metavar="DEVICE",
+                       help="with --auto: the motion device (default the effector's)")
+        p.add_argument("--sightings", type=int, default=24,
+                       help="with --auto: tip sightings to take (default 24)")
+        p.add_argument("--pairs", metavar="FILE",
                        help="image/robot point pairs, YAML or JSON (see docs/calibration.md)")
         p.add_argument("--out", required=True, metavar="CAL.json",
                        help="calibration file to write (.json, .yaml)")
         p.add_argument("--boards", nargs="+", metavar="IMG",
                        help="checkerboard photos, or directories of them: lens intrinsics")
         p.add_argument("--intrinsics", metavar="CAL.json",
-                       help="reuse the lens intrinsics of an earlier calibration instead")
+                       help="reuse the lens intrinsics of an earlier calibration instead "
+                            "(with --auto, default: the shipped simulated-bench file)")
         p.add_argument("--pattern", type=_pattern, default=(9, 6), metavar="COLSxROWS",
                        help="inner corners of the board (default 9x6)")
         p.add_argument("--square-mm", type=float, default=5.0, help="board square (default 5)")
@@ -84,6 +96,12 @@ class CalibrateCommand:
             raise UsageError(f"calibration file '{out}' must end in .json or .yaml")
         if not out.parent.is_dir():
             raise UsageError(f"cannot write '{out}': no directory '{out.parent}'")
+        if args.auto:
+            return _auto(args, out)
+        if args.pairs is None:
+            raise UsageError("give --pairs FILE (taught pairs), or --auto with --recipe")
+        if args.recipe:
+            raise UsageError("--recipe goes with --auto")
         if args.boards and args.intrinsics:
             raise UsageError("give --boards or --intrinsics, not both")
         if not args.square_mm > 0:
@@ -134,6 +152,37 @@ class CalibrateCommand:
         print(format_table(("calibration", "value"), rows))
         print(f"wrote {out}")
         return 0
+
+
+def _auto(args: argparse.Namespace, out: Path) -> int:
+    """``labflow calibrate --auto``: sight, fit, print the table, write the file."""
+    import math
+
+    from labflow import clock as clocks
+    from labflow import recipe as recipes
+    from labflow.tables import format_table
+    from labflow_vision import autocal
+    from labflow_vision.pipeline import SIM_BENCH, load_calibration
+
+    if not args.recipe:
+        raise UsageError("--auto needs --recipe RECIPE (its bed camera and motion devices)")
+    if args.pairs or args.boards:
+        raise UsageError("--auto takes no --pairs or --boards: it sights the tips itself")
+    if not autocal.MIN_SIGHTINGS <= args.sightings <= 500:
+        raise UsageError(f"--sightings must be between {autocal.MIN_SIGHTINGS} and 500")
+    lens_file = load_calibration(args.intrinsics or SIM_BENCH)
+    if lens_file.intrinsics is None:
+        raise UsageError(f"{args.intrinsics} holds no lens intrinsics")
+    loaded = recipes.load_checked(args.recipe)
+    camera, motion = autocal.recipe_roles(loaded, args.camera, args.motion)
+    settings = autocal.AutoSettings(lens_file.intrinsics, lens_file, args.sightings)
+    spec = loaded.recipe.clock
+    clock = clocks.SimClock(math.inf) if spec.simulated else clocks.RealClock()
+    cal = clock.run(lambda: autocal.calibrate_recipe(loaded, camera, motion, settings))
+    cal.save(out)
+    print(format_table(("automatic calibration", "estimate ± 1 sd"), autocal.report_rows(cal)))
+    print(f"wrote {out}")
+    return 0
 
 
 class SegmentCommand:

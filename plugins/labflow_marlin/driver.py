@@ -469,9 +469,18 @@ class Marlin:
 
     def command_for(self, pose: Pose) -> Pose:
         """The gantry XY/yaw that puts the contact point at ``pose`` (before backlash)."""
-        if self.kinematics is not None:
-            return self.kinematics.command_for(pose)
-        return self.arm.command_for(pose)
+        model = self.kinematics
+        if model is None:
+            return self.arm.command_for(pose)
+        cmd = model.command_for(pose)
+        # The yaw zero shifts the reachable line angles: a yaw just past the yaw axis's
+        # travel (by no more than the zero) is turned to the limit. The midpoint still lands
+        # where asked; the line is off by that turn, at most the yaw zero.
+        lo, hi = self.params.envelope.yaw
+        limit = lo if cmd.theta_deg < lo else hi if cmd.theta_deg > hi else None
+        if limit is not None and abs(cmd.theta_deg - limit) <= abs(model.yaw_zero_deg) + 1e-9:
+            cmd = model.command_for(Pose(pose.x, pose.y, limit + model.yaw_zero_deg))
+        return cmd
 
     def _compensated(self, cmd: Pose) -> tuple[dict[str, float], tuple[float, float]]:
         """The G1 target for ``cmd`` from the last command, backlash taken up by approaching

@@ -108,7 +108,8 @@ def find_tips(image: np.ndarray, count: int, yaw_deg: float) -> np.ndarray | Non
     d = np.array([math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))])
     pts = pts[np.argsort(pts @ d)]
     span = np.linalg.norm(pts[-1] - pts[0])
-    off_line = np.abs(np.cross(pts - pts[0], (pts[-1] - pts[0]) / max(span, 1e-9)))
+    u = (pts[-1] - pts[0]) / max(span, 1e-9)
+    off_line = np.abs((pts[:, 0] - pts[0, 0]) * u[1] - (pts[:, 1] - pts[0, 1]) * u[0])
     return pts if span > 0 and off_line.max() < 3.0 else None
 
 
@@ -367,7 +368,7 @@ async def sight(camera: Any, motion: Any, poses: list[tuple[Pose, int, int]],
     expected_dots = guess.to_px(plate.points())
     out = []
     saved = motion.kinematics
-    motion.kinematics = None  # the machine as it is: the fit is what finds its errors
+    motion.set_kinematics(None)  # the machine as it is: the fit is what finds its errors
     try:
         if not motion.homed:
             await motion.home()
@@ -384,7 +385,7 @@ async def sight(camera: Any, motion: Any, poses: list[tuple[Pose, int, int]],
                                 find_tips(frame, tips, pose.theta_deg),
                                 find_dots(frame, expected_dots), pose.theta_deg))
     finally:
-        motion.kinematics = saved
+        motion.set_kinematics(saved)
     return out
 
 

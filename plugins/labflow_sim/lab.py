@@ -268,8 +268,21 @@ class SimLab:
     def measured(self, film: str, pose_index: int, pose: Any) -> None:
         """The run stored a measurement of ``film``'s pose ``pose_index`` at contact ``pose``:
         its touchdowns (those intended there) go to ``contacts.jsonl`` named by it, with any
-        touchdown before them that no measurement claimed."""
+        touchdown before them that no measurement claimed.
+
+        A driver that corrects the arm (an arm model from ``calibrate --auto``) sends another
+        machine position than the nominal arm's for the same pose, so when no touchdown's
+        nominal intent is the pose, the last touchdowns at one machine position (the contact
+        and its re-seats) are the measurement's, and its pose is what they were meant for."""
         mine = [k for k, t in enumerate(self._pending) if _same_pose(t["intended"], pose)]
+        if not mine and self._pending:
+            last = self._pending[-1]["intended"]
+            k = len(self._pending)
+            while k and _same_pose(self._pending[k - 1]["intended"], last):
+                k -= 1
+            mine = list(range(k, len(self._pending)))
+            for t in self._pending[k:]:
+                t["intended"] = pose
         if mine:
             self._flush(mine[-1] + 1, film, pose_index, set(mine))
 

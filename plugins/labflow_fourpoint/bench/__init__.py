@@ -64,6 +64,9 @@ class PlacementBench:
                             help="which bench columns to run")
         parser.add_argument("--keep", metavar="DIR",
                             help="keep each bench's run (its truth in sim-truth/) in DIR/<bench>")
+        parser.add_argument("--bench-override", action="append", default=[], metavar="NAME=V",
+                            help="fix one bench error on every column (realism's names), "
+                                 "e.g. exchange_shift_mm=0; repeatable")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_fourpoint.bench.placement import run

@@ -229,10 +229,35 @@ def by_slide(contacts: Sequence[Contact], rows: Sequence[Row],
 # --- running the pipeline ---------------------------------------------------------------------
 
 
-def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path) -> Path:
-    """``recipe`` for one bench column, written to ``out``: its ``sim-lab`` on ``bench`` and
-    lab ``seed`` (its truth only in the run's ``sim-truth/``), ``slides`` slides captured,
-    no sinks and no analysis."""
+def parse_overrides(items: Sequence[str]) -> dict[str, float]:
+    """``NAME=VALUE`` bench overrides (``--bench-override``), checked against realism's table."""
+    from pydantic import ValidationError
+
+    from labflow_sim.realism import TABLE, BenchConfig
+
+    out: dict[str, float] = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in TABLE:
+            raise UsageError(f"--bench-override {item}: no bench error '{name}' "
+                             f"(one of: {', '.join(TABLE)})")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise UsageError(f"--bench-override {item}: '{value}' is not a number") from None
+    try:
+        BenchConfig.model_validate(out)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UsageError(f"--bench-override {err['loc'][0]}: {err['msg']}") from None
+    return out
+
+
+def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path,
+                 overrides: Mapping[str, float] | None = None) -> Path:
+    """``recipe`` for one bench column, written to ``out``: its ``sim-lab`` on ``bench`` (with
+    ``overrides`` fixing single errors) and lab ``seed`` (its truth only in the run's
+    ``sim-truth/``), ``slides`` slides captured, no sinks and no analysis."""
     try:
         doc = yaml.safe_load(recipe.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -243,7 +268,8 @@ def bench_recipe(recipe: Path, bench: str, slides: int, seed: int, out: Path) ->
     if len(labs) != 1:
         raise UsageError(f"{recipe}: bench placement needs a recipe with one sim-lab device")
     params = {k: v for k, v in (labs[0].get("params") or {}).items() if k != "truth_dir"}
-    labs[0]["params"] = {**params, "seed": seed, "bench": bench, "truth_maps": False}
+    labs[0]["params"] = {**params, "seed": seed, "truth_maps": False,
+                         "bench": {"preset": bench, **overrides} if overrides else bench}
     capture = [s for s in doc.get("pipeline") or [] if s.get("stage") == "capture"]
     counted = [s for s in capture if "count" in (s.get("params") or {})]
     if counted:
@@ -308,7 +334,8 @@ def score_run(run_dir: Path, probe_mm: float, per_hour: float
         raise UsageError(f"{run_dir}: {exc}") from None
 
 
-def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
+def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path,
+              overrides: Mapping[str, float] | None = None
               ) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
     """Run ``recipe`` on one bench through the full stack (unbounded simulated clock) in
     ``out/<bench>`` (its truth in ``sim-truth/`` there), and score it (:func:`score_run`)."""
@@ -321,7 +348,7 @@ def run_bench(recipe: Path, bench: str, slides: int, seed: int, out: Path
     run_dir = out / bench
     if run_dir.exists():
         raise UsageError(f"{run_dir} exists already: keep each bench run in a new folder")
-    path = bench_recipe(recipe, bench, slides, seed, out)
+    path = bench_recipe(recipe, bench, slides, seed, out, overrides)
     clock = clocks.SimClock(math.inf)
     engine = Engine(compile_recipe(recipes.load_checked(path)), run_dir, clock)
     outcome = clock.run(engine.run)
@@ -341,6 +368,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{recipe}: no such recipe")
     if args.json and not Path(args.json).resolve().parent.is_dir():
         raise UsageError(f"{args.json}: its folder does not exist")
+    overrides = parse_overrides(getattr(args, "bench_override", []))
     benches = BENCHES if args.bench == "both" else (args.bench,)
     keep = Path(args.keep) if args.keep else None
     taken = [str(keep / b) for b in benches if keep is not None and (keep / b).exists()]
@@ -352,10 +380,12 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = keep or Path(tmp)
         for bench in benches:
-            columns[bench], rows = run_bench(recipe, bench, args.slides, args.seed, out)
+            columns[bench], rows = run_bench(recipe, bench, args.slides, args.seed, out,
+                                             overrides)
             slides += [(bench, *r) for r in rows]
     wall = time.perf_counter() - t0
-    print(f"{recipe.name}, {args.slides} slide(s), lab seed {args.seed}, "
+    fixed = "".join(f", {k}={v:g}" for k, v in overrides.items())
+    print(f"{recipe.name}{fixed}, {args.slides} slide(s), lab seed {args.seed}, "
           f"{wall:.0f} s of wall time; figures per touchdown unless stated")
     print(format_table(("", *benches),
                        [(label, *("-" if columns[b][k] is None else columns[b][k]

@@ -17,6 +17,9 @@ devices:
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}
+  bed_camera:
+    plugin: sim-camera
+    params: {address: "${lab.bed_camera}"}
   motion:
     plugin: marlin
     params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
@@ -38,9 +41,14 @@ layout:
     composition: {linspace: [0, 1]}
 pipeline:
   - {stage: capture, devices: {camera: camera}}
-  - {stage: rectify, params: {calibration: simulated-bench}}
+  # No manual step: the bed camera sights the probe tips and a fiducial plate; the fit
+  # (docs/calibration.md) gives rectify its camera map and the motion device its arm model.
+  - {stage: calibrate, devices: {camera: bed_camera, motion: motion}}
+  - {stage: rectify, params: {calibration: auto}}
   - {stage: segment}
-  - {stage: predict_poses, params: {k: 3}}
+  # Lines within [1, 43] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
+  # reaches, and every bench must reach every planned line.
+  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 1.0, yaw_max_deg: 43.0}}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
   - {stage: measure}
 stream:

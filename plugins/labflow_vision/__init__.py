@@ -34,9 +34,10 @@ def labflow_register_devices() -> dict:
 
 @hookimpl
 def labflow_register_stages() -> dict:
-    from labflow_vision.stages import CaptureStage, RectifyStage, SegmentStage
+    from labflow_vision.stages import CalibrateStage, CaptureStage, RectifyStage, SegmentStage
 
-    return {"capture": CaptureStage, "rectify": RectifyStage, "segment": SegmentStage}
+    return {"capture": CaptureStage, "calibrate": CalibrateStage, "rectify": RectifyStage,
+            "segment": SegmentStage}
 
 
 @hookimpl

@@ -20,12 +20,22 @@ from labflow.protocols import FilmSet, Image
 Emit = Callable[[Any], Awaitable[None]]
 
 
+AUTO = "auto"  # the calibration the run's calibrate stage made (calibration.json in the run)
+AUTO_FILE = "calibration.json"
+
+
 def _calibration(path: str, ctx: Any = None) -> Any:
-    """Load a calibration: as given, else relative to the recipe's folder."""
+    """Load a calibration: as given, else relative to the recipe's folder; ``auto``: the one
+    the run's ``calibrate`` stage wrote."""
     from labflow_vision.pipeline import SIM_BENCH, load_calibration
 
     if path == SIM_BENCH:
         return load_calibration(path)
+    if path == AUTO:
+        made = Path(ctx.run.run_dir) / AUTO_FILE if ctx is not None else None
+        if made is None or not made.exists():
+            raise ValueError("calibration 'auto' needs a calibrate stage before this one")
+        return load_calibration(made)
     p = Path(path)
     source = getattr(getattr(getattr(ctx, "graph", None), "loaded", None), "source", None)
     if not p.is_absolute() and not p.exists() and source:
@@ -69,9 +79,57 @@ class CaptureStage:
             await emit(image)
 
 
+class CalibrateParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    intrinsics: str = Field("simulated-bench", description="calibration file with the lens")
+    sightings: int = Field(16, ge=8, le=500, description="tip sightings to fit")
+    probe_mm: float = Field(4.5, gt=0, description="outer tip to outer tip")
+    tips: int = Field(4, ge=2, le=8, description="tips on the probe")
+
+
+class CalibrateStage:
+    """``labflow calibrate --auto`` at the start of a run: the bed camera (role ``camera``)
+    sights the tips moved by the motion device (role ``motion``); the fit's camera map goes
+    to ``<run>/calibration.json`` (``rectify`` with ``calibration: auto`` reads it) and its arm
+    model to the motion device. Upstream items pass on once it is done, so nothing downstream
+    rectifies or moves before it."""
+
+    Params = CalibrateParams
+
+    def __init__(self, **params: Any) -> None:
+        self.params = CalibrateParams.model_validate(params)
+
+    def describe(self, graph: Any) -> str:
+        return f"camera map and arm model from {self.params.sightings} tip sightings"
+
+    async def run(self, ctx: Any, inbox: AsyncIterator[Any] | None, emit: Emit) -> None:
+        from labflow.kinematics import ArmModel
+        from labflow_vision import autocal
+
+        p = self.params
+        lens = await asyncio.to_thread(_calibration, p.intrinsics, ctx)
+        if lens.intrinsics is None:
+            raise ValueError(f"{p.intrinsics} holds no lens intrinsics")
+        settings = autocal.AutoSettings(lens.intrinsics, lens, p.sightings, p.probe_mm, p.tips)
+        motion = ctx.device("motion")
+        cal = await autocal.calibrate_devices(ctx.device("camera"), motion, settings)
+        cal.save(Path(ctx.run.run_dir) / AUTO_FILE)
+        assert cal.kinematics is not None
+        motion.set_kinematics(ArmModel.from_dict(cal.kinematics))
+        k = cal.kinematics
+        ctx.log.info("calibrated: held-out tips %.4f mm RMS; arm %+.3f mm, yaw zero %+.3f deg",
+                     cal.report["held_out_rms_mm"] or 0.0, k["arm_length_error_mm"],
+                     k["yaw_zero_deg"])
+        await ctx.publish("calibration", report=cal.report, kinematics=k)
+        if inbox is not None:
+            async for item in inbox:
+                await emit(item)
+
+
 class RectifyParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    calibration: str = Field(description="calibration file (or 'simulated-bench')")
+    calibration: str = Field(
+        description="calibration file, 'simulated-bench', or 'auto' (the calibrate stage's)")
     mm_per_px: float = Field(0.05, gt=0, le=10, description="rectified pixel size")
     bounds_mm: tuple[float, float, float, float] | None = Field(
         None, description="x0, y0, x1, y1 to keep (default: the camera's whole field)")

@@ -52,7 +52,7 @@ def test_an_unknown_predictor_is_named_with_its_line_and_a_suggestion(tmp_path, 
     text = edited("{k: 3}", "{predictor: sdcnnn, k: 3}")
     err = check_error(tmp_path, text, capsys)
     assert f":{line_of(text, 'sdcnnn')}:" in err
-    assert "pipeline[3].params.predictor" in err
+    assert "pipeline[4].params.predictor" in err  # after capture, calibrate, rectify, segment
     assert "unknown pose predictor 'sdcnnn' (did you mean 'sdcnn'?)" in err
 
 

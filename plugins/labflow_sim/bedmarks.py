@@ -1,11 +1,11 @@
 """What the bed camera sees besides the slide: the probe's tips and a fixed fiducial plate.
 
 * **The tips.** Each tip's end carries a small blue marker that the bed camera sees as a
-  sharp spot while the tips are low (within ``FOCUS_MM`` of the surface under them, which the
-  travel height is) and inside the field. The spots are where the tips truly are, on the bed
-  (``Mechanics.contact``, not the slide frame of ``Gantry.true_pose``), at their height, each
-  displaced by the bench's image-side noise (``mark_noise_px`` RMS per axis), drawn afresh and
-  deterministically for every frame.
+  sharp spot while the tips are low (within ``FOCUS_MM`` of the surface under them, as at the
+  travel height over the glass or the bed) and inside the field. The spots are where the tips
+  truly are, on the bed (``Mechanics.contact``, not the slide frame of ``Gantry.true_pose``),
+  at their height, each displaced by the bench's image-side noise (``mark_noise_px`` RMS per
+  axis), drawn afresh and deterministically for every frame.
 * **The fiducial plate.** A length standard from outside the gantry: a 1 mm thick frame plate
   fixed on the bed around the slide, its top flush with the glass top, with black dots
   printed on a ``PLATE_PITCH_MM`` grid in two strips left and right of the glass (columns
@@ -25,7 +25,7 @@ import numpy as np
 
 from labflow_sim.bedcamera import BedCamera
 
-FOCUS_MM = 2.5  # tips higher above the surface than this are out of focus: not seen
+FOCUS_MM = 3.5  # tips higher above the surface than this are out of focus: not seen
 TIP_SIGMA_PX = 1.6  # the tip marker's spot, Gaussian sigma
 TIP_RGB = (40.0, 90.0, 255.0)  # blue: no film, glass or bed colour is near it
 PLATE_PITCH_MM = 3.0

@@ -42,6 +42,11 @@ KIN_LIMITS = {  # a fit beyond these has not converged to a real bench
 _KIN = tuple(ARM_FIELDS)
 
 
+class CalibrationFailed(UsageError):
+    """The sightings cannot give a calibration (too few, not seen, no convergence): nothing
+    is written. ``labflow calibrate --auto`` exits 2 with this line."""
+
+
 @dataclass(frozen=True)
 class DotPlate:
     """A fiducial plate: dot centres in its own frame (mm), printed to ``pitch_mm``; the
@@ -190,7 +195,7 @@ class Fit:
 
 def solve(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate, r0: float,
           probe_mm: float, tip_z: float) -> Fit:
-    """The joint least-squares fit (see the module); UsageError if it does not converge."""
+    """The joint least-squares fit (see the module); CalibrationFailed if it cannot."""
     import cv2
     from scipy.optimize import least_squares
 
@@ -204,14 +209,15 @@ def solve(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate, r0
     dots = [(i, intrinsics.undistort(s.dots_px[ok])) for s in sightings
             for ok in [np.isfinite(s.dots_px).all(1)] for i in [np.nonzero(ok)[0]] if ok.any()]
     if not dots:
-        raise UsageError("the fiducial plate was not seen: no dots found in any frame")
+        raise CalibrationFailed("the fiducial plate was not seen: no dots found in any frame")
     i0, d0 = max(dots, key=lambda d: len(d[0]))
     if len(i0) < 6:
-        raise UsageError(f"only {len(i0)} fiducial plate dots found: the plate is not in view")
+        raise CalibrationFailed(f"only {len(i0)} fiducial plate dots found: the plate is not "
+                                "in view")
     obj = np.column_stack([plate_pts[i0], np.full(len(i0), -plate.z_mm)])
     ok, rvec, tvec = cv2.solvePnP(obj, d0, K, None, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
-        raise UsageError("the fiducial plate's dots give no camera pose")
+        raise CalibrationFailed("the fiducial plate's dots give no camera pose")
     x0 = np.r_[rvec.ravel(), tvec.ravel(), 0.0, 0.0, 0.0, np.zeros(len(_KIN))]
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, ArmModel]:
@@ -229,7 +235,7 @@ def solve(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate, r0
     try:
         sol = least_squares(residuals, x0, x_scale="jac", max_nfev=200)
     except (ValueError, np.linalg.LinAlgError) as exc:
-        raise UsageError(f"the calibration fit failed: {exc}") from None
+        raise CalibrationFailed(f"the calibration fit failed: {exc}") from None
     m, n = sol.fun.size, sol.x.size
     rms = float(np.sqrt(np.mean(sol.fun**2)))
     R, t, p, arm = unpack(sol.x)
@@ -244,13 +250,13 @@ def solve(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate, r0
         if bad:
             problem = f"the fit put {bad[0]} at {getattr(arm, bad[0]):.3g}, beyond any bench"
     if problem:
-        raise UsageError(f"calibration failed: {problem}; nothing was written")
+        raise CalibrationFailed(f"calibration failed: {problem}; nothing was written")
     J = sol.jac
     s2 = 2 * sol.cost / max(m - n, 1)
     try:
         cov = np.linalg.inv(J.T @ J) * s2
     except np.linalg.LinAlgError:
-        raise UsageError("calibration failed: the sightings do not pin every parameter "
+        raise CalibrationFailed("calibration failed: the sightings do not pin every parameter "
                          "(spread them over the field, yaws and approach sides)") from None
     sd = {k: float(math.sqrt(max(cov[9 + i, 9 + i], 0.0))) for i, k in enumerate(_KIN)}
     return Fit(arm, sd, rms, R, t, p, K)
@@ -263,17 +269,17 @@ def check_sightings(sightings: list[Sighting]) -> None:
     if len(seen) < MIN_SIGHTINGS:
         why = f" (the tips were not visible in {missing} of {len(sightings)} frames)" \
             if missing else ""
-        raise UsageError(f"{len(seen)} tip sightings are too few: the fit needs at least "
+        raise CalibrationFailed(f"{len(seen)} tip sightings are too few: the fit needs at least "
                          f"{MIN_SIGHTINGS}{why}")
     yaws = {round(s.command[2], 1) for s in seen}
     if len(yaws) < 3:
-        raise UsageError(f"the tips were sighted at {len(yaws)} yaw(s): arm length, yaw zero "
-                         "and contact-line offset need at least 3")
+        raise CalibrationFailed(f"the tips were sighted at {len(yaws)} yaw(s): arm length, yaw "
+                                "zero and contact-line offset need at least 3")
     for axis, name in ((0, "X"), (1, "Y")):
         sides = {s.lag[axis] for s in seen}
         if len(sides) < 2:
-            raise UsageError(f"every sighting approached {name} from the same side: backlash "
-                             "needs both")
+            raise CalibrationFailed(f"every sighting approached {name} from the same side: "
+                                    "backlash needs both")
 
 
 def held_out(sightings: list[Sighting], fit_args: tuple, intrinsics: Intrinsics,
@@ -299,7 +305,7 @@ def held_out(sightings: list[Sighting], fit_args: tuple, intrinsics: Intrinsics,
 
 def calibration_from(fit: Fit, intrinsics: Intrinsics, plane_z: float,
                      sightings: list[Sighting], plate: DotPlate, errors: np.ndarray,
-                     probe_mm: float) -> Calibration:
+                     probe_mm: float, tip_z: float) -> Calibration:
     """The ``rectify`` stage's calibration (the slide plane at ``plane_z``) with the arm."""
     H = plane_homography(fit.K, fit.R, fit.t, plane_z)
     best = max(sightings, key=lambda s: int(np.isfinite(s.dots_px).all(1).sum()))
@@ -321,6 +327,7 @@ def calibration_from(fit: Fit, intrinsics: Intrinsics, plane_z: float,
         "probe_mm": probe_mm,
         "plane_model": "pose",
         "mesh": False,
+        "camera_pose": {"R": fit.R.tolist(), "t_mm": fit.t.tolist(), "tip_z_mm": tip_z},
     }
     kin = {**fit.arm.as_dict(), "sd": {k: round(v, 6) for k, v in fit.sd.items()},
            "units": {k: u for k, (u, _) in ARM_FIELDS.items()}}
@@ -396,7 +403,46 @@ def fit_calibration(sightings: list[Sighting], intrinsics: Intrinsics, plate: Do
     args = (plate, r0, probe_mm, tip_z)
     fit = solve(sightings, intrinsics, *args)
     errors = held_out(sightings, args, intrinsics, probe_mm, tip_z)
-    return calibration_from(fit, intrinsics, plane_z, sightings, plate, errors, probe_mm)
+    return calibration_from(fit, intrinsics, plane_z, sightings, plate, errors, probe_mm, tip_z)
+
+
+RECHECK_SIGHTINGS = 3
+RECHECK_FACTOR = 1.5  # a cached calibration is kept while fresh sightings agree with it
+# within this many times its own held-out RMS (the tips' noise alone gives about that)
+
+
+def recheck_limit(cal: Calibration) -> float:
+    """mm: how far fresh sightings may be from ``cal`` for it to be kept."""
+    return RECHECK_FACTOR * float(cal.report.get("held_out_rms_mm") or 0.04)
+
+
+def disagreement(cal: Calibration, sightings: list[Sighting], probe_mm: float) -> float | None:
+    """RMS (mm) between fresh tip sightings and where ``cal`` (an ``--auto`` file) puts the
+    tips; None if it cannot tell (no camera pose or arm model, or no tips seen)."""
+    from labflow_vision.calibration import apply_homography
+
+    pose = cal.report.get("camera_pose")
+    seen = [s for s in sightings if s.tips_px is not None]
+    if not pose or not cal.kinematics or cal.intrinsics is None or not seen:
+        return None
+    arm = ArmModel.from_dict(cal.kinematics)
+    H = plane_homography(cal.intrinsics.K, np.array(pose["R"]), np.array(pose["t_mm"]),
+                         float(pose["tip_z_mm"]))
+    errors = []
+    for s in seen:
+        assert s.tips_px is not None
+        model = tip_positions(arm, np.array([s.command]), np.array([s.lag], float), probe_mm,
+                              len(s.tips_px))[0]
+        errors.append(apply_homography(H, cal.intrinsics.undistort(s.tips_px)) - model)
+    return float(np.sqrt(np.mean(np.sum(np.concatenate(errors) ** 2, axis=1))))
+
+
+async def still_valid(camera: Any, motion: Any, cal: Calibration, settings: AutoSettings
+                      ) -> float | None:
+    """Sight the tips ``RECHECK_SIGHTINGS`` times; the disagreement with ``cal`` (mm)."""
+    poses = targets(settings.guess.field_mm(), RECHECK_SIGHTINGS)
+    found = await sight(camera, motion, poses, settings.guess, settings.plate, settings.tips)
+    return disagreement(cal, found, settings.probe_mm)
 
 
 # --- on a recipe's devices ------------------------------------------------------------------

@@ -178,7 +178,11 @@ def _auto(args: argparse.Namespace, out: Path) -> int:
     settings = autocal.AutoSettings(lens_file.intrinsics, lens_file, args.sightings)
     spec = loaded.recipe.clock
     clock = clocks.SimClock(math.inf) if spec.simulated else clocks.RealClock()
-    cal = clock.run(lambda: autocal.calibrate_recipe(loaded, camera, motion, settings))
+    try:
+        cal = clock.run(lambda: autocal.calibrate_recipe(loaded, camera, motion, settings))
+    except autocal.CalibrationFailed as exc:  # what was missing; no file is written
+        print(f"labflow: {exc}", file=sys.stderr)
+        return 2
     cal.save(out)
     print(format_table(("automatic calibration", "estimate ± 1 sd"), autocal.report_rows(cal)))
     print(f"wrote {out}")

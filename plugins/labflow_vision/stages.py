@@ -111,9 +111,11 @@ class CalibrateStage:
         if lens.intrinsics is None:
             raise ValueError(f"{p.intrinsics} holds no lens intrinsics")
         settings = autocal.AutoSettings(lens.intrinsics, lens, p.sightings, p.probe_mm, p.tips)
-        motion = ctx.device("motion")
-        cal = await autocal.calibrate_devices(ctx.device("camera"), motion, settings)
-        cal.save(Path(ctx.run.run_dir) / AUTO_FILE)
+        motion, camera = ctx.device("motion"), ctx.device("camera")
+        cal = await self._cached(ctx, camera, motion, settings)
+        if cal is None:
+            cal = await autocal.calibrate_devices(camera, motion, settings)
+            cal.save(Path(ctx.run.run_dir) / AUTO_FILE)
         assert cal.kinematics is not None
         motion.set_kinematics(ArmModel.from_dict(cal.kinematics))
         k = cal.kinematics
@@ -124,6 +126,29 @@ class CalibrateStage:
         if inbox is not None:
             async for item in inbox:
                 await emit(item)
+
+    async def _cached(self, ctx: Any, camera: Any, motion: Any, settings: Any) -> Any:
+        """A resumed run's calibration, if a few fresh sightings still agree with it."""
+        from labflow.errors import UsageError
+        from labflow_vision import autocal
+        from labflow_vision.calibration import Calibration
+
+        path = Path(ctx.run.run_dir) / AUTO_FILE
+        if not path.exists():
+            return None
+        try:
+            cal = Calibration.load(path)
+        except UsageError as exc:
+            ctx.log.warning("recalibrating: %s", exc)
+            return None
+        off = await autocal.still_valid(camera, motion, cal, settings)
+        if off is None or off > autocal.recheck_limit(cal):
+            ctx.log.info("recalibrating: the tips are %s mm from the run's calibration",
+                         "?" if off is None else f"{off:.3f}")
+            return None
+        ctx.log.info("kept the run's calibration: %d fresh sightings agree to %.4f mm",
+                     autocal.RECHECK_SIGHTINGS, off)
+        return cal
 
 
 class RectifyParams(BaseModel):

@@ -115,6 +115,9 @@ def test_the_run_keeps_the_bench_truth_and_an_ideal_bench_lands_as_intended(run_
     events = [json.loads(t) for t in (truth / "events.jsonl").read_text().splitlines()]
     assert len(lines) == sum(e["kind"] == "touchdown" for e in events) >= 12
     for line in lines:
-        assert line["actual"] == pytest.approx(line["intended"], abs=1e-9)
+        # The run calibrates itself (calibrate stage): its frame and arm model are fitted
+        # from noisy sightings, so even an exact bench lands within the fit's accuracy.
+        assert line["actual"][:2] == pytest.approx(line["intended"][:2], abs=0.03)
+        assert line["actual"][2] == pytest.approx(line["intended"][2], abs=0.15)
         assert line["poor"] is False and line["contact_ohm"] == 0.0 and line["intensity"] == 1.0
         assert line["overtravel_mm"] > 0

@@ -77,6 +77,10 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             cal = await autocal.calibrate_devices(camera, marlin, settings)
             model = ArmModel.from_dict(cal.kinematics)
             out["cal"] = cal
+            out["recheck"] = await autocal.still_valid(camera, marlin, cal, settings)
+            stale = dataclasses.replace(cal, kinematics={**cal.kinematics,
+                                                         "arm_length_error_mm": 0.2})
+            out["recheck_stale"] = await autocal.still_valid(camera, marlin, stale, settings)
             out["on"] = await _landed(lab, marlin, cal, model, True)
             out["on_minus"] = await _landed(lab, marlin, cal, model, False)
             out["off"] = await _landed(lab, marlin, cal, None, True)
@@ -155,22 +159,22 @@ def _sighting(yaw: float, lag: tuple[int, int], seen: bool = True) -> autocal.Si
 
 def test_too_few_sightings_are_refused_naming_the_count():
     few = [_sighting(y, (i % 2, i % 2)) for i, y in enumerate((0, 14, 27, 40, 0))]
-    with pytest.raises(UsageError, match="5 tip sightings are too few"):
+    with pytest.raises(autocal.CalibrationFailed, match="5 tip sightings are too few"):
         autocal.check_sightings(few)
 
 
 def test_tips_not_visible_are_named():
     frames = [_sighting(0, (0, 0), seen=i < 3) for i in range(12)]
-    with pytest.raises(UsageError, match="not visible in 9 of 12 frames"):
+    with pytest.raises(autocal.CalibrationFailed, match="not visible in 9 of 12 frames"):
         autocal.check_sightings(frames)
 
 
 def test_one_yaw_or_one_approach_side_cannot_pin_the_arm():
     one_yaw = [_sighting(0, (i % 2, i % 2)) for i in range(10)]
-    with pytest.raises(UsageError, match="1 yaw"):
+    with pytest.raises(autocal.CalibrationFailed, match="1 yaw"):
         autocal.check_sightings(one_yaw)
     one_side = [_sighting((0, 14, 27)[i % 3], (1, i % 2)) for i in range(10)]
-    with pytest.raises(UsageError, match="X from the same side"):
+    with pytest.raises(autocal.CalibrationFailed, match="X from the same side"):
         autocal.check_sightings(one_side)
 
 
@@ -189,3 +193,10 @@ def test_the_kinematics_section_round_trips_and_a_damaged_one_is_refused(session
     with pytest.raises(UsageError, match="no 'kinematics' section"):
         Marlin(port="unused", kinematics=str(Path(__file__).parents[2] / "plugins"
                                              / "labflow_vision" / "sim_bench.json"))
+
+
+def test_a_cached_calibration_is_kept_only_while_fresh_sightings_agree(session):
+    limit = autocal.recheck_limit(session["cal"])
+    assert limit < 0.1
+    assert session["recheck"] is not None and session["recheck"] < limit
+    assert session["recheck_stale"] > limit  # the arm really is 0.4 mm longer, not 0.2

@@ -200,3 +200,11 @@ def test_a_cached_calibration_is_kept_only_while_fresh_sightings_agree(session):
     assert limit < 0.1
     assert session["recheck"] is not None and session["recheck"] < limit
     assert session["recheck_stale"] > limit  # the arm really is 0.4 mm longer, not 0.2
+
+
+def test_the_plate_calibrate_assumes_is_the_simulated_bench_plate():
+    from labflow_sim import bedmarks
+
+    plate = autocal.DotPlate()
+    assert np.array_equal(plate.points(), bedmarks.plate_points())
+    assert plate.z_mm == bedmarks.PLATE_Z_MM

@@ -208,3 +208,40 @@ def test_the_plate_calibrate_assumes_is_the_simulated_bench_plate():
     plate = autocal.DotPlate()
     assert np.array_equal(plate.points(), bedmarks.plate_points())
     assert plate.z_mm == bedmarks.PLATE_Z_MM
+
+
+def _synthetic_sightings(arm: ArmModel, shuffle: bool = False
+                         ) -> tuple[list[autocal.Sighting], Any]:
+    """Exact sightings through the simulated camera (its truth: tests only), no rendering."""
+    from labflow.kinematics import PivotArm
+    from labflow_sim.render import SimCamera
+    from labflow_sim.slide import Slide
+    from labflow_vision.calibration import Intrinsics
+
+    cam = SimCamera(Slide.generate(seed=0)).model
+    plate = autocal.DotPlate()
+    dots = cam.robot_to_pixel(plate.points(), plate.z_mm)
+    unseen = np.full_like(dots, np.nan)  # the plate read in the first frame only: quicker
+    out = []
+    for k, (pose, lag_x, lag_y) in enumerate(autocal.targets((9.0, 13.0, 110.0, 77.0), 12)):
+        cmd = PivotArm(25.0).command_for(pose)
+        tips = autocal.tip_positions(arm, np.array([cmd.as_list()]),
+                                     np.array([[lag_x, lag_y]], float), 4.5, 4)[0]
+        out.append(autocal.Sighting((cmd.x, cmd.y, cmd.theta_deg), (lag_x, lag_y),
+                                    cam.robot_to_pixel(tips, 3.0), dots if k == 0 else unseen))
+    if shuffle:  # every frame's tips paired with another frame's command
+        tips = [s.tips_px for s in out]
+        for s, t in zip(out, tips[5:] + tips[:5], strict=True):
+            s.tips_px = t
+    return out, Intrinsics(cam.K, cam.dist, cam.size)
+
+
+def test_exact_sightings_give_the_exact_arm_and_mismatched_ones_are_refused():
+    arm = ArmModel(25.0, 0.2, -0.1, 0.05, 0.03, 0.07, -0.3, 0.6, 0.1)
+    sightings, lens = _synthetic_sightings(arm)
+    fit = autocal.solve(sightings, lens, autocal.DotPlate(), 25.0, 4.5, 3.0)
+    for name in TRUTH_NAMES:
+        assert getattr(fit.arm, name) == pytest.approx(getattr(arm, name), abs=1e-5), name
+    wrong, lens = _synthetic_sightings(arm, shuffle=True)
+    with pytest.raises(autocal.CalibrationFailed, match="calibration failed: .*nothing was"):
+        autocal.solve(wrong, lens, autocal.DotPlate(), 25.0, 4.5, 3.0)

@@ -49,7 +49,7 @@ def test_the_shipped_recipes_pass(capsys):
 
 
 def test_an_unknown_predictor_is_named_with_its_line_and_a_suggestion(tmp_path, capsys):
-    text = edited("{k: 3}", "{predictor: sdcnnn, k: 3}")
+    text = edited("{k: 3,", "{predictor: sdcnnn, k: 3,")
     err = check_error(tmp_path, text, capsys)
     assert f":{line_of(text, 'sdcnnn')}:" in err
     assert "pipeline[4].params.predictor" in err  # after capture, calibrate, rectify, segment
@@ -78,7 +78,7 @@ def test_an_unknown_address_is_named_with_its_line_and_a_suggestion(tmp_path, ca
     err = check_error(tmp_path, text, capsys)
     assert f":{line_of(text, 'camra')}:" in err and "devices.camera.params.address" in err
     assert ("device 'lab' (sim-lab) has no address 'camra' (did you mean 'camera'? it has "
-            "marlin, keithley, leds, profilometer, camera, truth)") in err
+            "marlin, keithley, leds, profilometer, camera, bed_camera, truth)") in err
 
 
 def test_an_address_nothing_is_close_to_lists_the_known_ones(tmp_path, capsys):

@@ -69,7 +69,6 @@ class Sighting:
     lag: tuple[int, int]
     tips_px: np.ndarray | None
     dots_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # NaN: not found
-    yaw_hint: float = 0.0
 
 
 # --- detection --------------------------------------------------------------------------------
@@ -206,8 +205,11 @@ def solve(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate, r0
     tips_obs = np.array([intrinsics.undistort(s.tips_px) for s in used])
     ntips = tips_obs.shape[1]
     plate_pts = plate.points()
-    dots = [(i, intrinsics.undistort(s.dots_px[ok])) for s in sightings
-            for ok in [np.isfinite(s.dots_px).all(1)] for i in [np.nonzero(ok)[0]] if ok.any()]
+    dots = []  # (which plate dots, their undistorted pixels) per frame that saw any
+    for s in sightings:
+        ok = np.isfinite(s.dots_px).all(1)
+        if ok.any():
+            dots.append((np.nonzero(ok)[0], intrinsics.undistort(s.dots_px[ok])))
     if not dots:
         raise CalibrationFailed("the fiducial plate was not seen: no dots found in any frame")
     i0, d0 = max(dots, key=lambda d: len(d[0]))
@@ -390,7 +392,7 @@ async def sight(camera: Any, motion: Any, poses: list[tuple[Pose, int, int]],
             cmd = arm.command_for(pose)
             out.append(Sighting((cmd.x, cmd.y, cmd.theta_deg), (lag_x, lag_y),
                                 find_tips(frame, tips, pose.theta_deg),
-                                find_dots(frame, expected_dots), pose.theta_deg))
+                                find_dots(frame, expected_dots)))
     finally:
         motion.set_kinematics(saved)
     return out

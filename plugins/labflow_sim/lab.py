@@ -19,7 +19,8 @@ takes no time but is an exchange all the same. Each presented slide's truth is w
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
 ``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only: the imaging
 station's), ``bed_camera`` (``sim://bed-camera``: the same camera over the bed, which sees a
-loaded slide where its exchange put it, ``labflow_sim.bedcamera``) and ``truth``
+loaded slide where its exchange put it, ``labflow_sim.bedcamera``, and the probe tips and a
+fiducial plate, ``labflow_sim.bedmarks``) and ``truth``
 (the truth directory, with ``events.jsonl``). Tests and benchmarks reach the physics through
 ``lab.slide``, ``lab.truth``, ``lab.gantry`` and the simulators themselves.
 """

@@ -35,10 +35,16 @@ def labflow_register_devices() -> dict:
 
 @hookimpl
 def labflow_register_stages() -> dict:
-    from labflow_vision.stages import CaptureStage, RectifyStage, RegisterStage, SegmentStage
+    from labflow_vision.stages import (
+        CalibrateStage,
+        CaptureStage,
+        RectifyStage,
+        RegisterStage,
+        SegmentStage,
+    )
 
-    return {"capture": CaptureStage, "rectify": RectifyStage, "segment": SegmentStage,
-            "register": RegisterStage}
+    return {"capture": CaptureStage, "calibrate": CalibrateStage, "rectify": RectifyStage,
+            "segment": SegmentStage, "register": RegisterStage}
 
 
 @hookimpl

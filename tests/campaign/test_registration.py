@@ -19,7 +19,7 @@ from labflow_sim.realism import Exchange
 
 EXCHANGE = "bench: {preset: ideal, exchange_shift_mm: 0.4, exchange_rotation_deg: 1.0}"
 REGISTER = ("  - {stage: register, devices: {camera: bed_camera}, "
-            "params: {calibration: simulated-bench}}\n")
+            "params: {calibration: auto}}\n")
 EDITS = {"params: {count: 29}": "params: {count: 2}", "bench: realistic": EXCHANGE,
          "points: 40,": "points: 4,"}
 
@@ -103,8 +103,7 @@ def test_without_registration_contacts_land_off_by_the_exchange(unregistered):
 @pytest.fixture(scope="module")
 def refused(tmp_path_factory, small_slide_recipe, run_labflow):
     # Slide 1's exchange turns it by 0.93 deg (slide 0's by 0.22): beyond a 0.5 deg limit.
-    strict = REGISTER.replace("calibration: simulated-bench",
-                              "calibration: simulated-bench, max_rotation_deg: 0.5")
+    strict = REGISTER.replace("calibration: auto", "calibration: auto, max_rotation_deg: 0.5")
     return _campaign(tmp_path_factory.mktemp("refused"), small_slide_recipe, run_labflow,
                      {REGISTER: strict})
 

@@ -15,7 +15,6 @@ from labflow.geometry import MaskRegion, PixelFrame, PolygonRegion, Pose
 from labflow_fourpoint.bench.placement import (
     RECIPE,
     as_imaged,
-    bench_errors,
     bench_recipe,
     by_slide,
     column,
@@ -233,18 +232,6 @@ def test_a_registered_slides_poses_are_scored_on_the_slide_as_imaged():
     assert (stored[0]["x_mm"], stored[0]["y_mm"], stored[0]["yaw_deg"]) == pytest.approx(
         (11.0, 0.0, 5.0))
     assert moved[1]["intended"] == [3.0, 4.0, 5.0] and stored[1] == rows[1]  # not registered
-
-
-def test_bench_errors_fix_named_errors_and_name_a_wrong_one(tmp_path):
-    errors = bench_errors(["arm_length_error_mm=0", "backlash_x_mm=0.01"])
-    assert errors == {"arm_length_error_mm": 0.0, "backlash_x_mm": 0.01}
-    lab = yaml.safe_load(bench_recipe(RECIPE, "realistic", 1, 0, tmp_path, errors)
-                         .read_text())["devices"]["lab"]["params"]
-    assert lab["bench"] == {"preset": "realistic", **errors}
-    with pytest.raises(UsageError, match="no bench error 'arm_mm'"):
-        bench_errors(["arm_mm=0"])
-    with pytest.raises(UsageError, match="must be a number"):
-        bench_errors(["arm_length_error_mm=zero"])
 
 
 # --- the recipe it runs -----------------------------------------------------------------------

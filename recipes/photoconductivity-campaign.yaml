@@ -54,9 +54,10 @@ pipeline:
   - {stage: calibrate, devices: {camera: bed_camera, motion: motion}}
   - {stage: rectify, params: {calibration: auto}}
   - {stage: segment}
-  # Lines within [1, 43] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
-  # reaches, and every bench must reach every planned line.
-  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 1.0, yaw_max_deg: 43.0}}}
+  # Lines within [2, 42] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
+  # reaches, and registration turns a slide's lines by its exchange (up to 1 deg); every bench
+  # must reach every planned line.
+  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 2.0, yaw_max_deg: 42.0}}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
   - {stage: load_slide, devices: {handler: lab}}
   - {stage: register, devices: {camera: bed_camera}, params: {calibration: auto}}

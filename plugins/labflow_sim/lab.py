@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import shutil
 import tempfile
 from collections.abc import Collection
@@ -140,6 +141,9 @@ class SimLab:
         self.contacts = ContactsFile(truth_dir / "contacts.jsonl")
         self._batch: str | None = None  # the batch on the bed, in a campaign
         self._pending: list[dict] = []  # touchdowns lifted, waiting for their measurement
+        # (nominal intent, pose) of every claimed touchdown: a later touchdown at the same
+        # command that no measurement claims (a reference re-measure) was meant for that pose.
+        self._meant: list[tuple[Any, Any, Any]] = []
         self._contact_rng = np.random.default_rng([seed, 0xC0C8])  # poor contacts' noise
         self.head = ProbeHead(cfg.head.r0_mm, cfg.head.probe_mm)
         self.gantry = Gantry(self.slide, self.head, self.truth,
@@ -283,6 +287,7 @@ class SimLab:
                 k -= 1
             mine = list(range(k, len(self._pending)))
             for t in self._pending[k:]:
+                self._meant.append((t["batch"], t["intended"], pose))
                 t["intended"] = pose
         if mine:
             self._flush(mine[-1] + 1, film, pose_index, set(mine))
@@ -291,6 +296,8 @@ class SimLab:
                claimed: Collection[int] = ()) -> None:
         for k, touch in enumerate(self._pending[:upto]):
             named = k in claimed
+            if not named:
+                touch = {**touch, "intended": self._meant_for(touch["batch"], touch["intended"])}
             line = contact_line(touch["slide"], self.head.probe_mm, touch,
                                 film if named else None, pose if named else None)
             line["intensity"] = touch["intensity"]
@@ -298,6 +305,15 @@ class SimLab:
                 line["slide"] = touch["batch"]
             self.contacts.append(line)
         del self._pending[:upto]
+
+    def _meant_for(self, batch: Any, nominal: Any) -> Any:
+        """The pose a claimed touchdown on this slide at this command was meant for (the same
+        yaw, within a backlash's reach), or the nominal intent when there is none."""
+        near = [(math.hypot(n.x - nominal.x, n.y - nominal.y), pose)
+                for b, n, pose in self._meant
+                if b == batch and abs(n.theta_deg - nominal.theta_deg) < 1e-3]
+        near = [(d, pose) for d, pose in near if d < 0.2]
+        return min(near, key=lambda item: item[0])[1] if near else nominal
 
     def keep_truth_in(self, directory: Path) -> None:
         """Copy the truth to ``directory`` as well when the lab closes (a run's sim-truth)."""

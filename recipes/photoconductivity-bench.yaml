@@ -2,7 +2,8 @@
 # this bench's own before the first run; `labflow check` passes as shipped, but the run stops
 # with one line naming the first device it cannot reach. Bring the bench up in this order
 # (docs/motion.md, docs/instruments.md, docs/calibration.md):
-#   1. motion: `labflow motion PORT home`, then `jog` to a film and note the surface height;
+#   1. motion: `labflow motion PORT home`, then `jog` to a film and note the surface height
+#      (roughly: the run touches off over each slide by current onset and tracks it);
 #   2. calibration: photograph the checkerboard, jog the probe tip onto ~15 marks, then
 #      `labflow calibrate --boards boards/ --pairs points.yaml --out bench.json`;
 #   3. the source meter's VISA resource (on its front panel or from the GPIB/LAN adapter) and
@@ -21,8 +22,8 @@ devices:
     params: {source: 0, frames: 8, exposure: null, white_balance_k: null}
   motion:
     plugin: marlin
-    # PLACEHOLDER: the controller's serial port, and the slide surface height found in step 1.
-    params: {port: /dev/ttyACM0, surface_z_mm: 1.0, home_on_open: true}
+    # PLACEHOLDER: the controller's serial port, and the rough surface height from step 1.
+    params: {port: /dev/ttyACM0, surface_z_mm: 1.0, home_on_open: true, overtravel_mm: 0.02}
   meter:
     plugin: keithley2400
     # PLACEHOLDER: the source meter's VISA resource, e.g. GPIB0::24::INSTR or
@@ -35,7 +36,7 @@ devices:
 effector:
   plugin: fourpoint
   devices: {motion: motion, meter: meter, light: light}
-  params: {v_start: -40, v_stop: 40, points: 40}
+  params: {v_start: -40, v_stop: 40, points: 40, touch: onset, height_map_points: 4}
 layout:
   # PLACEHOLDER: where the drops were cast, in the robot frame, and what each one is.
   grid: {rows: 5, cols: 7, pitch_mm: 10, origin_mm: [30, 25]}

@@ -19,7 +19,7 @@ devices:
     params: {address: "${lab.camera}"}
   motion:
     plugin: marlin
-    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true}
+    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true, overtravel_mm: 0.02}
   meter:
     plugin: keithley2400
     params: {resource: "${lab.keithley}", mode: buffered}
@@ -29,7 +29,7 @@ devices:
 effector:
   plugin: fourpoint
   devices: {motion: motion, meter: meter, light: light}
-  params: {v_start: -40, v_stop: 40, points: 40}
+  params: {v_start: -40, v_stop: 40, points: 40, touch: onset, height_map_points: 4}
 layout:
   # 5 x 7 drops at 10 mm pitch around the slide centre (60, 45) mm, iodide fraction x
   # running from 0 (MAPbBr3) to 1 (MAPbI3) along the array.

@@ -15,7 +15,7 @@ devices:
     params: {seed: 0, truth_maps: false, bench: realistic}
   motion:
     plugin: marlin
-    params: {port: "${lab.marlin}", surface_z_mm: 1.0}
+    params: {port: "${lab.marlin}", overtravel_mm: 0.02, surface_z_mm: 1.0}
   meter:
     plugin: keithley2400
     params: {resource: "${lab.keithley}", mode: buffered}
@@ -25,7 +25,7 @@ devices:
 effector:
   plugin: fourpoint
   devices: {motion: motion, meter: meter, light: light}
-  params: {v_start: -40, v_stop: 40, points: 40}
+  params: {v_start: -40, v_stop: 40, points: 40, touch: onset}
 pipeline:
   - stage: hand-poses
     devices: {lab: lab}

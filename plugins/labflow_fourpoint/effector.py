@@ -71,6 +71,15 @@ class FourPointParams(ContactParams):
     contact_retries: int = Field(
         1, ge=0, le=5, description="times a contact interrupted by a device fault (a "
         "disconnect, an unrecovered timeout) is made safe and measured again")
+    touch: Literal["verify", "onset"] = Field(
+        "verify", description="verify: trust the positioner's surface estimate and check the "
+        "contact with one reading; onset: find the surface by current onset at the verify bias "
+        "(a reading per step), which also keeps the estimate tracking Z drift")
+    height_map_points: int = Field(
+        0, ge=0, le=25, description="touch-offs by current onset, spread over each slide's "
+        "planned contacts, before its first contact (0: none)")
+    height_map_fit: Literal["plane", "bilinear", "quadratic"] = Field(
+        "plane", description="the surface fitted to them (3, 4 and 6 points at least)")
     led_decay: Literal["overlapped", "in_contact"] = Field(
         "overlapped",
         description="wait the LEDs' off-decay while lifting and moving on (overlapped), or "
@@ -182,19 +191,40 @@ class FourPointProbe(ContactEffector):
         self.history.append(dict(self.timing))
 
     async def touchdown(self) -> Contact:
-        """Touch down; where the positioner can retry deeper, let current decide contact."""
+        """Touch down: by current onset (``touch: onset``) where the positioner can sense;
+        else, where it can retry deeper, let current decide contact."""
+        if self.p.touch == "onset" and _takes(self.motion.touchdown, "sensor"):
+            contact = await self.motion.touchdown(sensor=OnsetSensor(self))
+            if not contact.ok:
+                await self.meter.make_safe()
+            return contact
         if self.p.verify_bias_V is not None and _takes(self.motion.touchdown, "verify"):
             return await self.motion.touchdown(verify=self._conducts)
         return await self.motion.touchdown()
 
+    async def prepare_plan(self, poses: Sequence[Pose]) -> None:
+        """Before a slide's first contact: touch off by current onset at
+        ``height_map_points`` of its planned poses, spread over it, and have the positioner
+        fit its surface estimate to them (it then tracks from there)."""
+        mapper = getattr(self.motion, "map_surface", None)
+        if not self.p.height_map_points or mapper is None or not poses:
+            return
+        try:
+            await mapper(spread_out(poses, self.p.height_map_points), OnsetSensor(self),
+                         self.p.height_map_fit)
+        finally:
+            await self.meter.make_safe()
+
+    async def _current(self) -> float:
+        """One reading at the verify bias (the sweep's start, so nothing jumps after)."""
+        bias = float(self.p.v_start if self.p.verify_bias_V is None else self.p.verify_bias_V)
+        if hasattr(self.meter, "measure_current"):
+            return float(await self.meter.measure_current(bias))
+        return float(np.asarray(await self.meter.sweep([bias]))[-1])
+
     async def _conducts(self) -> bool:
         """One reading at the verify bias; the source is made safe again if nothing flows."""
-        bias = float(self.p.verify_bias_V or 0.0)
-        if hasattr(self.meter, "measure_current"):
-            current = await self.meter.measure_current(bias)
-        else:
-            current = float(np.asarray(await self.meter.sweep([bias]))[-1])
-        if abs(current) > self.p.verify_floor_A:
+        if abs(await self._current()) > self.p.verify_floor_A:
             return True
         await self.meter.make_safe()  # the positioner is about to move Z
         return False
@@ -257,6 +287,30 @@ class FourPointProbe(ContactEffector):
                 problems.append(f"{name}: {exc}")
         if problems:
             raise RuntimeError("; ".join(problems))
+
+
+class OnsetSensor:
+    """The probe touches when a reading at the verify bias exceeds ``verify_floor_A`` (an
+    overflow, NaN, counts as touching: the tips are on something that conducts)."""
+
+    def __init__(self, probe: FourPointProbe) -> None:
+        self.probe = probe
+
+    async def touching(self) -> bool:
+        current = abs(await self.probe._current())
+        return not current <= self.probe.p.verify_floor_A
+
+
+def spread_out(poses: Sequence[Pose], n: int) -> list[Pose]:
+    """``n`` of ``poses`` spread over their extent: the one nearest the lower left first, then
+    each time the one farthest from those taken (farthest-point sampling)."""
+    xy = np.array([(p.x, p.y) for p in poses])
+    chosen = [int(np.argmin(xy.sum(axis=1)))]
+    gap = np.hypot(*(xy - xy[chosen[0]]).T)
+    while len(chosen) < min(n, len(poses)):
+        chosen.append(int(np.argmax(gap)))
+        gap = np.minimum(gap, np.hypot(*(xy - xy[chosen[-1]]).T))
+    return [poses[i] for i in chosen]
 
 
 def _takes(fn: Any, name: str) -> bool:

@@ -31,7 +31,7 @@ from labflow.kinematics import AxisLimits, MotionModel, PivotArm, trapezoid_time
 from labflow.protocols import Contact
 from labflow_marlin import gcode
 from labflow_marlin.link import MarlinDisconnected, MarlinError, MarlinLink, MarlinTimeout
-from labflow_marlin.surface import SurfaceMap, load_points
+from labflow_marlin.surface import MIN_POINTS, Fit, SurfaceMap, load_points
 from labflow_marlin.touchdown import (
     MAX_OVERTRAVEL_MM,
     ContactSensor,
@@ -40,6 +40,7 @@ from labflow_marlin.touchdown import (
     touch_down_map,
     touch_down_sensed,
 )
+from labflow_marlin.tracking import HeightTracker
 
 log = logging.getLogger(__name__)
 
@@ -118,8 +119,16 @@ class MarlinParams(BaseModel):
     surface_points: list[tuple[float, float, float]] | str | None = Field(
         None, description="touch-off [x, y, z] points, or a jog recording (YAML) holding them"
     )
-    surface_fit: Literal["plane", "bilinear"] = "plane"
+    surface_fit: Fit = "plane"
     surface_z_mm: float | None = Field(None, description="nominal surface height, without a map")
+    track_heights: bool = Field(
+        True, description="feed each current-onset touchdown's height back into the surface "
+        "estimate (follows Z drift and what the map misses); false trusts the map alone")
+    track_length_mm: float = Field(6.0, gt=0, description="how far a found height informs")
+    track_memory_s: float = Field(900.0, gt=0, description="how long a found height informs")
+    onset_window_mm: float = Field(
+        0.02, gt=0, le=MAX_OVERTRAVEL_MM, description="least half-width of a tracked onset "
+        "search (it widens to 3x the estimate's recent misses, up to clearance_mm)")
     max_in_flight: int = Field(4, ge=1, le=32, description="unacknowledged lines at once")
     timeout_factor: float = Field(1.5, ge=1.0)
     timeout_margin_s: float = Field(2.0, gt=0)
@@ -173,6 +182,8 @@ class Marlin:
             points = (load_points(p.surface_points) if isinstance(p.surface_points, str)
                       else p.surface_points)
             self.surface = SurfaceMap.fit(points, p.surface_fit)
+        # Heights found by current onset since the last map (see ``tracking``).
+        self.tracker = HeightTracker(self._base_at, p.track_length_mm, p.track_memory_s)
         self.firmware = ""
         self.homes = 0  # G28s sent (a reconnect shows up here)
         self.reconnects = 0
@@ -521,6 +532,11 @@ class Marlin:
     # -- surface and touchdown ---------------------------------------------------------------
 
     def surface_at(self, x: float, y: float) -> float:
+        """The surface estimate at (x, y) now: the map (or nominal height), followed by the
+        heights current onset found since (unless ``track_heights`` is off)."""
+        return self.tracker.z_at(x, y)
+
+    def _base_at(self, x: float, y: float) -> float:
         if self.surface is not None:
             return self.surface.z_at(x, y)
         if self.params.surface_z_mm is not None:
@@ -533,12 +549,15 @@ class Marlin:
         self,
         sensor: ContactSensor | None = None,
         verify: Callable[[], Awaitable[bool]] | None = None,
+        wide: bool = False,
     ) -> Contact:
         """Bring the probe onto the surface under the contact point (see ``touchdown``).
 
         With ``sensor`` (e.g. :class:`~labflow_marlin.touchdown.CurrentOnset`) the surface is
-        found by current onset; otherwise the surface map is trusted and ``verify`` (when
-        given) says whether an attempt made contact.
+        found by current onset, searched for in a window about the estimate as wide as its
+        recent misses (``wide``: the whole clearance, as for a touch-off), and the height found
+        updates the estimate. Otherwise the estimate is trusted and ``verify`` (when given)
+        says whether an attempt made contact.
         """
         if not self._settled:
             raise MarlinError("touchdown needs a completed move to a checked pose first")
@@ -546,30 +565,60 @@ class Marlin:
         estimate = self.surface_at(contact.x, contact.y)
         self._check(z=estimate + 2 * self.policy.clearance_mm)
         self._check(z=floor_for(estimate))
-        if sensor is not None:
-            return await touch_down_sensed(self, estimate, self.policy, sensor)
-        return await touch_down_map(self, estimate, self.policy, verify)
+        if sensor is None:
+            return await touch_down_map(self, estimate, self.policy, verify)
+        window = None
+        if not wide and self.params.track_heights:
+            window = self.tracker.window(self.params.onset_window_mm, self.policy.clearance_mm)
+        result = await touch_down_sensed(self, estimate, self.policy, sensor, window, window)
+        if result.ok and result.surface_mm is not None and self.params.track_heights:
+            # The surface lies between this step and the one above: half a step up, on average.
+            found = result.surface_mm + self.policy.onset_step_mm / 2
+            self.tracker.add(contact.x, contact.y, found, clock.get().now(), scored=not wide)
+        return result
 
     async def touch_off(self, sensor: ContactSensor) -> tuple[float, float, float]:
         """Find the surface under the contact point by current onset; lift; return x, y, z."""
-        result = await self.touchdown(sensor)
+        result = await self.touchdown(sensor, wide=True)
         await self.lift()
         if not result.ok:
             raise MarlinError(f"touch-off failed: {result.reason}")
+        assert result.surface_mm is not None
         pose = await self.position()
-        return (pose.x, pose.y, result.surface_mm)
+        return (pose.x, pose.y, result.surface_mm + self.policy.onset_step_mm / 2)
 
     async def map_surface(
-        self, points: Sequence[tuple[float, float]], sensor: ContactSensor,
-        kind: Literal["plane", "bilinear"] = "plane",
-    ) -> SurfaceMap:
-        """Touch off at each (x, y) by current onset and fit the surface map."""
+        self, points: Sequence[tuple[float, float] | Pose], sensor: ContactSensor,
+        kind: Fit = "plane",
+    ) -> SurfaceMap | None:
+        """Touch off by current onset at each point (an (x, y) at yaw 0, or a contact pose)
+        and start the surface estimate afresh from them: fitted as ``kind`` when enough
+        touch-offs succeeded, else a plane, else their heights alone. A touch-off that finds no
+        current (off a conductor) is left out. Returns the fitted map, None without one."""
         touched = []
-        for x, y in points:
-            await self.move_to(Pose(x, y, 0.0))
-            touched.append(await self.touch_off(sensor))
-        self.surface = SurfaceMap.fit(touched, kind)
-        return self.surface
+        for point in points:
+            pose = point if isinstance(point, Pose) else Pose(point[0], point[1], 0.0)
+            await self.move_to(pose)
+            try:
+                touched.append(await self.touch_off(sensor))
+            except MarlinError as exc:
+                if not self.homed:  # a fault, not a missed touch-off
+                    raise
+                log.warning("surface map: %s at (%.2f, %.2f): left out", exc, pose.x, pose.y)
+        fit = next((k for k in (kind, "plane") if len(touched) >= MIN_POINTS[k]), None)
+        try:
+            surface = SurfaceMap.fit(touched, fit) if fit else None
+        except ValueError:  # in a line
+            surface = None
+        if surface is not None:
+            self.surface = surface
+        # The map's own points seed the estimate; its residual, how far to trust it at first.
+        spread = surface.rms_mm if surface and surface.points > MIN_POINTS[surface.kind] else None
+        self.tracker.restart(self._base_at, spread)
+        now = clock.get().now()
+        for x, y, z in touched:  # what the fit misses there is known locally
+            self.tracker.add(x, y, z, now, scored=False)
+        return surface
 
     # -- stopping ---------------------------------------------------------------------------
 

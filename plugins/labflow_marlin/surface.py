@@ -2,7 +2,8 @@
 
 A user (or an automatic current-onset touch-off) records ``(x, y, z)`` where the probe just
 touches at three or more places. A plane ``z = a + b x + c y`` needs three; a bilinear surface
-``z = a + b x + c y + d x y`` four, and follows a slide that is warped as well as tilted. The
+``z = a + b x + c y + d x y`` four, and follows a slide that is warped as well as tilted; a
+quadratic ``z = a + b x + c y + d x^2 + e x y + f y^2`` six, and follows a bowed one too. The
 fit's residual is kept, so touchdown knows how far to trust it.
 """
 
@@ -15,8 +16,8 @@ from typing import Literal
 
 import numpy as np
 
-Fit = Literal["plane", "bilinear"]
-MIN_POINTS: dict[str, int] = {"plane": 3, "bilinear": 4}
+Fit = Literal["plane", "bilinear", "quadratic"]
+MIN_POINTS: dict[str, int] = {"plane": 3, "bilinear": 4, "quadratic": 6}
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,7 @@ class SurfaceMap:
             raise ValueError("touch-off points must be [x, y, z] triples")
         need = MIN_POINTS.get(kind)
         if need is None:
-            raise ValueError(f"unknown surface fit '{kind}' (choose plane or bilinear)")
+            raise ValueError(f"unknown surface fit '{kind}' (choose plane, bilinear or quadratic)")
         if len(p) < need:
             raise ValueError(
                 f"a {kind} surface needs at least {need} touch-off points, got {len(p)}"
@@ -58,6 +59,8 @@ def _design(x: np.ndarray, y: np.ndarray, kind: Fit) -> np.ndarray:
     columns = [np.ones_like(x), x, y]
     if kind == "bilinear":
         columns.append(x * y)
+    elif kind == "quadratic":
+        columns += [x * x, x * y, y * y]
     return np.column_stack(columns)
 
 

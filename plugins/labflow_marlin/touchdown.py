@@ -9,8 +9,9 @@ height), and no Z below ``estimate - 0.2 mm`` is ever commanded. Two ways to mak
 * **Current onset**: with a source meter biasing the tips, descend in ``onset_step_mm`` steps
   and stop at the first current above the noise floor, then press ``overtravel_mm`` more. The
   probe is at most one step past the surface when the current appears, so the settings must
-  keep ``onset_step_mm + overtravel_mm`` within the limit. A retry descends again with its
-  steps offset by half a step.
+  keep ``onset_step_mm + overtravel_mm`` within the limit. The search may be narrowed to a
+  window about a trusted estimate (each step costs a reading); a retry searches to the limit,
+  or starts higher when current flowed already, with its steps offset by half a step.
 
 So overtravel past the true surface is at most 0.2 mm plus however far the true surface lies
 above the estimate; with current onset it is at most one step plus the press. After all
@@ -101,21 +102,33 @@ async def touch_down_map(
 
 
 async def touch_down_sensed(
-    stage: ZStage, estimate_mm: float, policy: TouchPolicy, sensor: ContactSensor
+    stage: ZStage, estimate_mm: float, policy: TouchPolicy, sensor: ContactSensor,
+    above_mm: float | None = None, below_mm: float | None = None,
 ) -> Contact:
-    """Descend in steps from above ``estimate_mm`` until ``sensor`` reports contact."""
-    top = estimate_mm + policy.clearance_mm
-    bottom = floor_for(estimate_mm)
+    """Descend in steps from above ``estimate_mm`` until ``sensor`` reports contact.
+
+    The search runs from ``above_mm`` above the estimate (default the clearance) down to
+    ``below_mm`` below it (default, and at most, the limit). A narrow window suits an estimate
+    known to be good (a tracked one): each step costs a reading. When a descent finds nothing
+    the retry searches down to the limit; when current already flows at the top, the retry
+    starts one clearance higher (at most twice the clearance above the estimate).
+    """
+    above = policy.clearance_mm if above_mm is None else min(above_mm, policy.clearance_mm)
+    below = MAX_OVERTRAVEL_MM if below_mm is None else min(below_mm, MAX_OVERTRAVEL_MM)
     attempts = policy.retries + 1
     for attempt in range(1, attempts + 1):
+        top, bottom = estimate_mm + above, estimate_mm - below
         await stage.move_z(top, policy.fast_mm_s)
         if getattr(sensor, "calibrated", True) is False:
             await sensor.calibrate()  # type: ignore[attr-defined]  # lifted: the floor
         if await sensor.touching():
             await stage.move_z(top + policy.clearance_mm, policy.fast_mm_s)
+            if attempt < attempts and above < 2 * policy.clearance_mm - 1e-9:
+                above = min(above + policy.clearance_mm, 2 * policy.clearance_mm)
+                continue
             return Contact(
                 False, None, estimate_mm, attempt, sensed=True,
-                reason=f"current flows {policy.clearance_mm:.3g} mm above the surface "
+                reason=f"current flows {above:.3g} mm above the surface "
                 "estimate: the estimate is wrong, or the meter sees a short",
             )
         offset = (attempt - 1) % 2 * policy.onset_step_mm / 2  # a retry steps in between
@@ -124,15 +137,16 @@ async def touch_down_sensed(
             z = max(z - policy.onset_step_mm, bottom)
             await stage.move_z(z, policy.slow_mm_s)
             if await sensor.touching():
-                rest = max(z - policy.overtravel_mm, bottom)
+                rest = max(z - policy.overtravel_mm, floor_for(estimate_mm))
                 if rest < z:
                     await stage.move_z(rest, policy.slow_mm_s)
                 return Contact(True, rest, z, attempt, sensed=True)
         await stage.move_z(top, policy.fast_mm_s)
+        below = MAX_OVERTRAVEL_MM
     return Contact(
         False, None, estimate_mm, attempts, sensed=True,
         reason=f"no current above the noise floor after {attempts} descents to "
-        f"{MAX_OVERTRAVEL_MM:g} mm below the surface estimate {estimate_mm:.3f} mm",
+        f"{below:g} mm below the surface estimate {estimate_mm:.3f} mm",
     )
 
 

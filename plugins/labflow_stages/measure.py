@@ -3,8 +3,10 @@
 Before touchdown each pose is checked with the core contact check against its film's region
 and the contacts already accepted on that film; a pose that fails is never touched and is
 stored as skipped with its reason. Targets with a committed measurement (a resumed run) are
-skipped without moving. :class:`~labflow.protocols.Unplaced` items (contacts asked for that no
-pose fitted) are kept with the batch's targets, so ``summary.json`` counts them.
+skipped without moving. An effector with ``prepare_plan(poses)`` is handed the poses still to
+measure before the first of them (the fourpoint probe's touch-off height map).
+:class:`~labflow.protocols.Unplaced` items (contacts asked for that no pose fitted) are kept
+with the batch's targets, so ``summary.json`` counts them.
 """
 
 from __future__ import annotations
@@ -98,6 +100,11 @@ class MeasureStage:
             contact_mm=rules.contact_length if rules else None,
             stage="measure",
         )
+        todo = [t.pose for t in targets if (t.film, t.index) not in done]
+        prepare = getattr(ctx.effector, "prepare_plan", None)
+        if prepare is not None and todo:
+            await ctx.checkpoint()
+            await prepare(todo)  # e.g. a touch-off height map of this slide
         accepted: dict[str, list[Pose]] = {}
         for target in targets:
             film = films.get((plan.batch, target.film))

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from labflow import clock as clocks
+from labflow.geometry import ContactRules, Pose, check_contact
 
 
 class Peer:
@@ -202,3 +203,18 @@ class TinyMarlin:
 def run_sim(main: Callable[[], Awaitable[Any]]) -> Any:
     """Run ``main`` on simulated time, as fast as the host allows."""
     return clocks.SimClock(time_scale=math.inf).run(main)
+
+
+def contact_pose(film: Any) -> Pose | None:
+    """A valid contact pose on ``film`` (the widest-clearance one near its centre), if any."""
+    rules = ContactRules()
+    best: tuple[float, Pose] | None = None
+    for yaw in range(0, 45, 4):
+        for dx in (-0.6, 0.0, 0.6):
+            for dy in (-0.6, 0.0, 0.6):
+                pose = Pose(film.centroid[0] + dx, film.centroid[1] + dy, float(yaw))
+                verdict = check_contact(pose, film.region, rules=rules)
+                clearance = film.region.clearance(*pose.endpoints(rules.contact_length))
+                if verdict and (best is None or clearance > best[0]):
+                    best = (clearance, pose)
+    return best[1] if best else None

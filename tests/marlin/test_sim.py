@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from marlin_peers import run_sim
+from marlin_peers import contact_pose, run_sim
 
 from labflow import clock
-from labflow.geometry import ContactRules, Pose, check_contact
+from labflow.geometry import Pose
 from labflow_marlin.driver import Marlin, NotHomedError
 from labflow_marlin.link import MarlinError, MarlinTimeout
 from labflow_marlin.surface import SurfaceMap, load_points
@@ -117,21 +117,6 @@ def test_a_disconnect_leads_to_a_reconnect_and_a_rehome_before_the_next_move(tmp
         after = commands[begin:]
         first_move = next(i for i, c in enumerate(after) if c.startswith("G1"))
         assert "G28" in after[:first_move]
-
-
-def contact_pose(film: Any) -> Pose | None:
-    """A valid contact pose on ``film`` (the widest-clearance one near its centre), if any."""
-    rules = ContactRules()
-    best: tuple[float, Pose] | None = None
-    for yaw in range(0, 45, 4):
-        for dx in (-0.6, 0.0, 0.6):
-            for dy in (-0.6, 0.0, 0.6):
-                pose = Pose(film.centroid[0] + dx, film.centroid[1] + dy, float(yaw))
-                verdict = check_contact(pose, film.region, rules=rules)
-                clearance = film.region.clearance(*pose.endpoints(rules.contact_length))
-                if verdict and (best is None or clearance > best[0]):
-                    best = (clearance, pose)
-    return best[1] if best else None
 
 
 def corner_contacts(films: list) -> list[Pose]:

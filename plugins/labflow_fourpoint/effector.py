@@ -302,11 +302,17 @@ class OnsetSensor:
 
 
 def spread_out(poses: Sequence[Pose], n: int) -> list[Pose]:
-    """``n`` of ``poses`` spread over their extent: the one nearest the lower left first, then
-    each time the one farthest from those taken (farthest-point sampling)."""
+    """``n`` of ``poses`` spread over their extent: the four corners first (the extremes of
+    -x-y, x+y, x-y and y-x, where a fitted surface would otherwise extrapolate), then each
+    time the one farthest from those taken."""
     xy = np.array([(p.x, p.y) for p in poses])
-    chosen = [int(np.argmin(xy.sum(axis=1)))]
-    gap = np.hypot(*(xy - xy[chosen[0]]).T)
+    chosen: list[int] = []
+    for direction in ((-1, -1), (1, 1), (1, -1), (-1, 1)):
+        corner = int(np.argmax(xy @ direction))
+        if corner not in chosen:
+            chosen.append(corner)
+    chosen = chosen[:n]
+    gap = np.min([np.hypot(*(xy - xy[i]).T) for i in chosen], axis=0)
     while len(chosen) < min(n, len(poses)):
         chosen.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.hypot(*(xy - xy[chosen[-1]]).T))

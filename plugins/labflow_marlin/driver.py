@@ -128,7 +128,8 @@ class MarlinParams(BaseModel):
     track_memory_s: float = Field(900.0, gt=0, description="how long a found height informs")
     onset_window_mm: float = Field(
         0.02, gt=0, le=MAX_OVERTRAVEL_MM, description="least half-width of a tracked onset "
-        "search (it widens to 3x the estimate's recent misses, up to clearance_mm)")
+        "search (it widens to 3x the estimate's recent misses, and by as much again where "
+        "no height was found near, up to clearance_mm)")
     max_in_flight: int = Field(4, ge=1, le=32, description="unacknowledged lines at once")
     timeout_factor: float = Field(1.5, ge=1.0)
     timeout_margin_s: float = Field(2.0, gt=0)
@@ -569,7 +570,8 @@ class Marlin:
             return await touch_down_map(self, estimate, self.policy, verify)
         window = None
         if not wide and self.params.track_heights:
-            window = self.tracker.window(self.params.onset_window_mm, self.policy.clearance_mm)
+            window = self.tracker.window(contact.x, contact.y, self.params.onset_window_mm,
+                                         self.policy.clearance_mm)
         result = await touch_down_sensed(self, estimate, self.policy, sensor, window, window)
         if result.ok and result.surface_mm is not None and self.params.track_heights:
             # The surface lies between this step and the one above: half a step up, on average.

@@ -17,8 +17,8 @@ touchdown starts from
   shape the map misses (a bow, a thicker film), learned from the contacts around it.
 
 It never extrapolates a slope from a few close points, so one odd film cannot tilt it. How far
-it was off at recent touchdowns (``error_rms_mm``) sets how wide the next sensed touchdown's
-search window must be.
+it was off at recent touchdowns (``error_rms_mm``), and how little it knows near the next one
+(``nearness``), set how wide that touchdown's search window must be.
 """
 
 from __future__ import annotations
@@ -75,9 +75,16 @@ class HeightTracker:
 
     def z_at(self, x: float, y: float) -> float:
         """Estimated surface height (mm) at (x, y), as of the newest touch."""
+        return self._estimate(x, y)[0]
+
+    def nearness(self, x: float, y: float) -> float:
+        """How much of the estimate at (x, y) rests on touches near it: 0 (none) to 1."""
+        return self._estimate(x, y)[1]
+
+    def _estimate(self, x: float, y: float) -> tuple[float, float]:
         base = self.base(x, y)
         if not self.touches:
-            return base
+            return base, 0.0
         p = np.array([(c.x, c.y, c.residual, c.t) for c in self.touches])
         residual = p[:, 2]
         # Ages count from the newest touch: after a pause the last heights still lead.
@@ -85,8 +92,9 @@ class HeightTracker:
         recent = float(fresh @ residual / fresh.sum())
         d2 = (p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2
         w = fresh * np.exp(-d2 / (2 * self.length_mm**2))
+        share = float(w.sum() / (self.prior + w.sum()))
         near = float(w @ (residual - recent) / (self.prior + w.sum()))
-        return base + recent + near
+        return base + recent + near, share
 
     @property
     def error_rms_mm(self) -> float | None:
@@ -95,8 +103,14 @@ class HeightTracker:
             return None
         return math.sqrt(sum(e * e for e in self.errors) / len(self.errors))
 
-    def window(self, least_mm: float, most_mm: float, sigmas: float = 3.0) -> float:
-        """How far above (and below) the estimate a sensed touchdown should search: ``sigmas``
-        recent misses, within [least_mm, most_mm]; ``most_mm`` before anything is known."""
+    def window(self, x: float, y: float, least_mm: float, most_mm: float,
+               sigmas: float = 3.0) -> float:
+        """How far above (and below) the estimate at (x, y) a sensed touchdown should search:
+        ``sigmas`` recent misses, at least ``least_mm``, and up to ``least_mm`` more where no
+        touch is near (the misses were mostly made near earlier touches); at most
+        ``most_mm``, which is also the answer before anything is known."""
         rms = self.error_rms_mm
-        return most_mm if rms is None else min(max(sigmas * rms, least_mm), most_mm)
+        if rms is None:
+            return most_mm
+        wide = max(sigmas * rms, least_mm) + (1.0 - self.nearness(x, y)) * least_mm
+        return min(wide, most_mm)

@@ -66,7 +66,10 @@ def test_each_touchdown_truth_names_its_slide(campaign):
     assert len(lines) == sum(e["kind"] == "touchdown" for e in events)
     for batch in ("0", "1"):
         mine = [line for line in lines if line["slide"] == batch]
-        assert [m["film"] for m in mine] == [r["film"] for r in rows if r["batch"] == batch]
+        films = [r["film"] for r in rows if r["batch"] == batch]
+        # The slide's touch-off height map (4 touch-offs at measured poses) comes first.
+        assert {m["film"] for m in mine[:4]} <= set(films)
+        assert [m["film"] for m in mine[4:]] == films
     # Each slide was loaded onto the bed: an exchange each, at zero on an exact bench.
     exchanges = json.loads((truth / "bench.json").read_text())["exchanges"]
     assert [e["batch"] for e in exchanges] == ["0", "1"]

@@ -573,6 +573,8 @@ class Marlin:
             window = self.tracker.window(contact.x, contact.y, self.params.onset_window_mm,
                                          self.policy.clearance_mm)
         result = await touch_down_sensed(self, estimate, self.policy, sensor, window, window)
+        if window is not None and not result.ok:
+            self.tracker.missed(window)
         if result.ok and result.surface_mm is not None and self.params.track_heights:
             # The surface lies between this step and the one above: half a step up, on average.
             found = result.surface_mm + self.policy.onset_step_mm / 2
@@ -596,7 +598,14 @@ class Marlin:
         """Touch off by current onset at each point (an (x, y) at yaw 0, or a contact pose)
         and start the surface estimate afresh from them: fitted as ``kind`` when enough
         touch-offs succeeded, else a plane, else their heights alone. A touch-off that finds no
-        current (off a conductor) is left out. Returns the fitted map, None without one."""
+        current (off a conductor) is left out. Returns the fitted map, None without one.
+
+        Each touch-off looks for the surface about the height last found (drift included), not
+        an old map's tilt: a new slide is flat about its nominal height, not about the last
+        one's shape."""
+        level = self.tracker.level()
+        if level is not None:
+            self.tracker.restart(lambda x, y: level)
         touched = []
         for point in points:
             pose = point if isinstance(point, Pose) else Pose(point[0], point[1], 0.0)

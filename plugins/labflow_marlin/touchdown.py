@@ -10,8 +10,9 @@ height), and no Z below ``estimate - 0.2 mm`` is ever commanded. Two ways to mak
   and stop at the first current above the noise floor, then press ``overtravel_mm`` more. The
   probe is at most one step past the surface when the current appears, so the settings must
   keep ``onset_step_mm + overtravel_mm`` within the limit. The search may be narrowed to a
-  window about a trusted estimate (each step costs a reading); a retry searches to the limit,
-  or starts higher when current flowed already, with its steps offset by half a step.
+  window about a trusted estimate (each step costs a reading). A retry starts higher when
+  current flowed already; after a full-depth descent found nothing it descends again, its
+  steps offset by half a step. Nothing found in a narrowed window ends the touchdown.
 
 So overtravel past the true surface is at most 0.2 mm plus however far the true surface lies
 above the estimate; with current onset it is at most one step plus the press. After all
@@ -108,10 +109,14 @@ async def touch_down_sensed(
     """Descend in steps from above ``estimate_mm`` until ``sensor`` reports contact.
 
     The search runs from ``above_mm`` above the estimate (default the clearance) down to
-    ``below_mm`` below it (default, and at most, the limit). A narrow window suits an estimate
-    known to be good (a tracked one): each step costs a reading. When a descent finds nothing
-    the retry searches down to the limit; when current already flows at the top, the retry
-    starts one clearance higher (at most twice the clearance above the estimate).
+    ``below_mm`` below it (default, and at most, the limit). When current already flows at the
+    top, the retry starts one clearance higher (at most twice the clearance above the
+    estimate). When a full-depth descent finds nothing, the retry descends again.
+
+    A narrowed window (``below_mm`` given) is for an estimate known to be good (a tracked
+    one): each step costs a reading. Finding nothing in it ends the touchdown: the tips rest
+    on something that does not conduct (a tip off the film), and pressing deeper there only
+    presses harder; the caller widens its next window.
     """
     above = policy.clearance_mm if above_mm is None else min(above_mm, policy.clearance_mm)
     below = MAX_OVERTRAVEL_MM if below_mm is None else min(below_mm, MAX_OVERTRAVEL_MM)
@@ -142,7 +147,12 @@ async def touch_down_sensed(
                     await stage.move_z(rest, policy.slow_mm_s)
                 return Contact(True, rest, z, attempt, sensed=True)
         await stage.move_z(top, policy.fast_mm_s)
-        below = MAX_OVERTRAVEL_MM
+        if below_mm is not None:
+            return Contact(
+                False, None, estimate_mm, attempt, sensed=True,
+                reason=f"no current above the noise floor within {below:.3g} mm of the "
+                f"surface estimate {estimate_mm:.3f} mm (a tip off the film?)",
+            )
     return Contact(
         False, None, estimate_mm, attempts, sensed=True,
         reason=f"no current above the noise floor after {attempts} descents to "

@@ -35,11 +35,12 @@ Base = Callable[[float, float], float]  # (x, y) mm -> surface height mm
 
 @dataclass(frozen=True)
 class Touch:
-    """A height where the probe found the surface: robot X, Y (mm) at clock time ``t``, and
-    how far above the base it was (``residual``, mm)."""
+    """A height where the probe found the surface: robot X, Y, Z (mm) at clock time ``t``,
+    and how far above the base it was (``residual``, mm)."""
 
     x: float
     y: float
+    z: float
     residual: float
     t: float
 
@@ -70,7 +71,7 @@ class HeightTracker:
         miss = z - self.z_at(x, y)
         if scored:
             self.errors.append(miss)
-        self.touches.append(Touch(x, y, z - self.base(x, y), t))
+        self.touches.append(Touch(x, y, z, z - self.base(x, y), t))
         return miss
 
     def z_at(self, x: float, y: float) -> float:
@@ -87,14 +88,32 @@ class HeightTracker:
             return base, 0.0
         p = np.array([(c.x, c.y, c.residual, c.t) for c in self.touches])
         residual = p[:, 2]
-        # Ages count from the newest touch: after a pause the last heights still lead.
-        fresh = np.exp(-(p[:, 3].max() - p[:, 3]) / self.memory_s)
+        fresh = self._freshness()
         recent = float(fresh @ residual / fresh.sum())
         d2 = (p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2
         w = fresh * np.exp(-d2 / (2 * self.length_mm**2))
         share = float(w.sum() / (self.prior + w.sum()))
         near = float(w @ (residual - recent) / (self.prior + w.sum()))
         return base + recent + near, share
+
+    def _freshness(self) -> np.ndarray:
+        """Each touch's weight by age; ages count from the newest touch, so that after a pause
+        the last heights still lead."""
+        t = np.array([c.t for c in self.touches])
+        return np.exp(-(t.max() - t) / self.memory_s)
+
+    def level(self) -> float | None:
+        """The recent mean height found, wherever it was (None before any): where a new slide
+        of the same nominal height is to be looked for, drift included."""
+        if not self.touches:
+            return None
+        fresh = self._freshness()
+        return float(fresh @ np.array([c.z for c in self.touches]) / fresh.sum())
+
+    def missed(self, window_mm: float) -> None:
+        """A touchdown found no surface within ``window_mm`` of the estimate: score a miss of
+        twice that, so that the next windows widen (a stale estimate recovers)."""
+        self.errors.append(2.0 * window_mm)
 
     @property
     def error_rms_mm(self) -> float | None:

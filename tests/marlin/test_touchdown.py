@@ -128,6 +128,13 @@ def test_plane_and_bilinear_fits():
     assert SurfaceMap.fit(tilted).z_at(50, 40) == pytest.approx(1.15)
     with pytest.raises(ValueError, match="at least 4"):
         SurfaceMap.fit(corners[:3], "bilinear")
+    bowed = lambda x, y: 1.0 + 0.001 * x - 2e-5 * (x - 50) ** 2 - 3e-5 * (y - 35) ** 2  # noqa: E731
+    grid = [(x, y, bowed(x, y)) for x in (10, 50, 90) for y in (10, 35, 60)]
+    quadratic = SurfaceMap.fit(grid, "quadratic")
+    assert quadratic.z_at(30.0, 35.0) == pytest.approx(bowed(30.0, 35.0), abs=1e-9)
+    assert SurfaceMap.fit(grid, "bilinear").rms_mm > 1e-3  # a bow is not a warp
+    with pytest.raises(ValueError, match="at least 6"):
+        SurfaceMap.fit(grid[:5], "quadratic")
     with pytest.raises(ValueError, match="in a line"):
         SurfaceMap.fit([(0, 0, 1), (1, 1, 1), (2, 2, 1)])
 
@@ -145,3 +152,42 @@ def test_touch_off_points_from_a_jog_recording(tmp_path):
     assert points == [[10, 10, 1.05], [90, 10, 1.10], [10, 60, 1.00]]
     params = MarlinParams(port="x", surface_points=str(path))
     assert params.surface_points == str(path)
+
+
+def test_a_narrowed_search_ends_where_nothing_conducts():
+    """A tracked estimate is searched about closely; nothing there is a tip off the film, not
+    a reason to press deeper (down to the limit, as a full-depth search would)."""
+    policy = TouchPolicy(overtravel_mm=0.02, onset_step_mm=0.02, retries=2)
+    probe = SpringProbe(surface_mm=0.9)  # 0.1 mm below the 1.0 estimate: outside the window
+    contact = asyncio.run(touch_down_sensed(probe, 1.0, policy, probe, 0.03, 0.03))
+    assert not contact.ok and contact.attempts == 1 and "within 0.03 mm" in contact.reason
+    assert min(z for z, _ in probe.moves) == pytest.approx(0.97)
+    near = SpringProbe(surface_mm=1.012)
+    found = asyncio.run(touch_down_sensed(near, 1.0, policy, near, 0.03, 0.03))
+    assert found.ok and 0 < near.deepest_press <= 0.04 + 1e-9
+    high = SpringProbe(surface_mm=1.1)  # above the window: current at its top, start higher
+    contact = asyncio.run(touch_down_sensed(high, 1.0, policy, high, 0.03, 0.03))
+    assert contact.ok and contact.attempts == 2
+    assert high.deepest_press == pytest.approx(1.1 - 1.03)  # the approach to the window's top
+    assert 1.1 - contact.z_mm <= 0.04 + 1e-9  # and then one step and the press, as ever
+
+
+def test_the_tracker_follows_drift_and_what_the_map_misses():
+    from labflow_marlin.tracking import HeightTracker
+
+    tracker = HeightTracker(lambda x, y: 1.0, length_mm=6.0, memory_s=900.0)
+    assert tracker.z_at(10, 10) == 1.0 and tracker.window(10, 10, 0.02, 0.3) == 0.3
+    rng = np.random.default_rng(0)
+    spots = [*rng.uniform(0, 100, (194, 2)), *(50 + rng.uniform(-3, 3, (6, 2)))]
+    for k, (x, y) in enumerate(spots):  # every 30 s: 40 um/h up; a 0.03 mm bump at (50, 50)
+        bump = 0.03 * np.exp(-((x - 50) ** 2 + (y - 50) ** 2) / 50)
+        tracker.add(x, y, 1.0 + 40e-3 * k * 30 / 3600 + bump, t=30.0 * k)
+    drift = 40e-3 * 199 * 30 / 3600
+    lag = 40e-3 * 900 / 3600  # an exponential memory of 900 s trails a ramp by 900 s of it
+    assert tracker.z_at(10, 90) == pytest.approx(1.0 + drift - lag, abs=0.004)
+    assert tracker.z_at(50, 50) - tracker.z_at(10, 90) > 0.02  # the bump, learned near it
+    narrow = tracker.window(50, 50, 0.02, 0.3)
+    assert 0.02 <= narrow < 0.05
+    tracker.missed(narrow)  # nothing found: the next searches widen
+    assert tracker.window(50, 50, 0.02, 0.3) > narrow
+    assert tracker.level() == pytest.approx(1.0 + drift - lag, abs=0.01)

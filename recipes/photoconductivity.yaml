@@ -31,11 +31,12 @@ effector:
   devices: {motion: motion, meter: meter, light: light}
   # Each touchdown finds the surface by current onset, from a touch-off map of the slide
   # tracked as it drifts (docs/motion.md, "Height tracking"), and is checked before the sweeps
-  # (a poor contact is pressed further, then re-seated); the LEDs' intensity is tracked on a
-  # reference contact per slide and G_ph is corrected for it (docs/instruments.md, "Contact
-  # check" and "LED drift").
+  # (a poor contact is pressed further, then re-seated: 0.035 mm more than the touchdown's
+  # own 0.02 mm press past first current, so the overtravel stays within 0.10 mm); the LEDs'
+  # intensity is tracked on a reference contact per slide and G_ph is corrected for it
+  # (docs/instruments.md, "Contact check" and "LED drift").
   params: {v_start: -40, v_stop: 40, points: 40, touch: onset, height_map_points: 4,
-           contact_check: true, drift_reference: true}
+           contact_check: true, press_mm: 0.035, drift_reference: true}
 layout:
   # 5 x 7 drops at 10 mm pitch around the slide centre (60, 45) mm, iodide fraction x
   # running from 0 (MAPbBr3) to 1 (MAPbI3) along the array.

@@ -19,7 +19,8 @@ takes no time but is an exchange all the same. Each presented slide's truth is w
 ``addresses`` holds ``marlin``, ``leds`` and ``profilometer`` (stable links to ptys),
 ``keithley`` (a VISA resource), ``camera`` (``sim://camera``, in-process only: the imaging
 station's), ``bed_camera`` (``sim://bed-camera``: the same camera over the bed, which sees a
-loaded slide where its exchange put it, ``labflow_sim.bedcamera``) and ``truth``
+loaded slide where its exchange put it, ``labflow_sim.bedcamera``, and the probe tips and a
+fiducial plate, ``labflow_sim.bedmarks``) and ``truth``
 (the truth directory, with ``events.jsonl``). Tests and benchmarks reach the physics through
 ``lab.slide``, ``lab.truth``, ``lab.gantry`` and the simulators themselves.
 """
@@ -39,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from labflow import clock
 from labflow.errors import UsageError
-from labflow_sim import contact
+from labflow_sim import bedmarks, contact
 from labflow_sim.config import SimConfig, load_sim_config
 from labflow_sim.faults import FaultPlan
 from labflow_sim.gantry import Gantry
@@ -145,6 +146,7 @@ class SimLab:
                              cfg.marlin.damage_overtravel_mm, cfg.marlin.bed_z_mm, self.bench,
                              on_contact=self._contact_truth)
         self.faults = FaultPlan(cfg.faults, self.truth, seed)
+        self.bed_marks = bedmarks.install(self)  # the tips and the fiducial plate, seen
 
         marlin_port = self._port("marlin")
         self.marlin = MarlinSim(cfg.marlin, self.gantry, marlin_port.write_line,
@@ -267,8 +269,21 @@ class SimLab:
     def measured(self, film: str, pose_index: int, pose: Any) -> None:
         """The run stored a measurement of ``film``'s pose ``pose_index`` at contact ``pose``:
         its touchdowns (those intended there) go to ``contacts.jsonl`` named by it, with any
-        touchdown before them that no measurement claimed."""
+        touchdown before them that no measurement claimed.
+
+        A driver that corrects the arm (an arm model from ``calibrate --auto``) sends another
+        machine position than the nominal arm's for the same pose, so when no touchdown's
+        nominal intent is the pose, the last touchdowns at one machine position (the contact
+        and its re-seats) are the measurement's, and its pose is what they were meant for."""
         mine = [k for k, t in enumerate(self._pending) if _same_pose(t["intended"], pose)]
+        if not mine and self._pending:
+            last = self._pending[-1]["intended"]
+            k = len(self._pending)
+            while k and _same_pose(self._pending[k - 1]["intended"], last):
+                k -= 1
+            mine = list(range(k, len(self._pending)))
+            for t in self._pending[k:]:
+                t["intended"] = pose
         if mine:
             self._flush(mine[-1] + 1, film, pose_index, set(mine))
 

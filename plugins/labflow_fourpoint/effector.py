@@ -429,14 +429,19 @@ class FourPointProbe(ContactEffector):
     async def prepare_plan(self, poses: Sequence[Pose]) -> None:
         """Before a slide's first contact: touch off by current onset at
         ``height_map_points`` of its planned poses, spread over it, and have the positioner
-        fit its surface estimate to them (it then tracks from there)."""
+        fit its surface estimate to them (it then tracks from there). A device fault during
+        the map is made safe and left to the contacts: they search from the last estimate."""
         mapper = getattr(self.motion, "map_surface", None)
         if not self.p.height_map_points or mapper is None or not poses:
             return
         try:
             await mapper(spread_out(poses, self.p.height_map_points), OnsetSensor(self),
                          self.p.height_map_fit)
-        finally:
+        except Exception as exc:
+            log.warning("height map interrupted (%s): making safe, measuring without it", exc)
+            with contextlib.suppress(Exception):  # each step is tried; errors are logged
+                await self.make_safe()
+        else:
             await self.meter.make_safe()
 
     async def _current(self) -> float:

@@ -5,8 +5,9 @@
 # imaged at the camera station while the one before it is still being measured, so vision,
 # pose prediction and planning of slide n+1 overlap the measurement of slide n; the load_slide
 # stage exchanges the slides (here the simulated lab, 30 s each; on a bench the operator-slides
-# device or a slide-robot plugin) only once the last pose of the previous slide is stored. The
-# run is resumable like any other:
+# device or a slide-robot plugin) only once the last pose of the previous slide is stored; the
+# register stage then finds where the exchange really put the slide (a look through the bed
+# camera) and moves the plan by it before the first contact. The run is resumable like any other:
 # `labflow run recipes/photoconductivity-campaign.yaml --resume DIR`.
 name: photoconductivity-campaign
 description: 24-hour photoconductivity campaign, 29 slides of drop-cast MAPb(Br1-xIx)3 gradients (simulated)
@@ -57,11 +58,13 @@ pipeline:
   - {stage: calibrate, devices: {camera: bed_camera, motion: motion}}
   - {stage: rectify, params: {calibration: auto}}
   - {stage: segment}
-  # Lines within [1, 43] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
-  # reaches, and every bench must reach every planned line.
-  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 1.0, yaw_max_deg: 43.0}}}
+  # Lines within [2, 42] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
+  # reaches, and registration turns a slide's lines by its exchange (up to 1 deg); every bench
+  # must reach every planned line.
+  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 2.0, yaw_max_deg: 42.0}}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
   - {stage: load_slide, devices: {handler: lab}}
+  - {stage: register, devices: {camera: bed_camera}, params: {calibration: auto}}
   - {stage: measure}
 stream:
   sinks:

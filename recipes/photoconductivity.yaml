@@ -1,9 +1,11 @@
 # The paper's procedure on the simulated lab, started in-process: capture the slide, rectify
 # it to the robot frame with a calibration made from the simulator's fixtures, segment the
 # 35 films and name them by the layout, predict 3 contact poses per film with the default
-# SDCNN, plan the path on modelled travel time, then measure every pose with the four-point
-# probe (-40 V to +40 V, 40 points, dark and lit, buffered sweeps). Everything streams to
-# run.rrd (Rerun) and is committed to the run's store as it happens.
+# SDCNN, plan the path on modelled travel time, check where the slide lies with a second look
+# through the bed camera (register: about 0 here, the slide is imaged where it is probed), then
+# measure every pose with the four-point probe (-40 V to +40 V, 40 points, dark and lit,
+# buffered sweeps). Everything streams to run.rrd (Rerun) and is committed to the run's store
+# as it happens.
 name: photoconductivity
 description: Four-point photoconductivity map of a drop-cast MAPb(Br1-xIx)3 gradient (simulated)
 seed: 0
@@ -53,10 +55,12 @@ pipeline:
   - {stage: calibrate, devices: {camera: bed_camera, motion: motion}}
   - {stage: rectify, params: {calibration: auto}}
   - {stage: segment}
-  # Lines within [1, 43] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
-  # reaches, and every bench must reach every planned line.
-  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 1.0, yaw_max_deg: 43.0}}}
+  # Lines within [2, 42] deg: a yaw zero error (up to 1 deg) shifts the lines the yaw axis
+  # reaches, and registration turns a slide's lines by its exchange (up to 1 deg); every bench
+  # must reach every planned line.
+  - {stage: predict_poses, params: {k: 3, options: {yaw_min_deg: 2.0, yaw_max_deg: 42.0}}}
   - {stage: plan, devices: {motion: motion}, params: {metric: time}}
+  - {stage: register, devices: {camera: bed_camera}, params: {calibration: auto}}
   - {stage: measure}
 stream:
   sinks:

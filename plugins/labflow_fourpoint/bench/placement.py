@@ -15,7 +15,9 @@ hand-made inputs):
 
 * placement error: ``film_offset_true`` (where the midpoint really was, from the film's true
   centroid) against the intended midpoint's offset from labflow's own centroid of that film
-  (from its stored region), so calibration, registration, segmentation and mechanics all count;
+  (from its stored region), so calibration, registration, segmentation and mechanics all count
+  (a registered slide's intended poses are first taken back onto the slide as it was imaged,
+  through the run's own registration, :func:`as_imaged`: the frame of the truth's ``actual``);
 * yaw error: ``actual`` yaw - ``intended`` yaw, as an undirected line's angle (within +-90 deg);
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
 * poor contacts: per touchdown (``poor`` when the probe lifted), and left after re-seat: per
@@ -84,6 +86,32 @@ def region_centroid(region: Region) -> tuple[float, float]:
         x, y = region.centroid()
         return float(x), float(y)
     raise ValueError("a film region that is neither a mask nor a polygon has no centroid here")
+
+
+def as_imaged(contacts: Sequence[Contact], rows: Sequence[Row],
+              registration: Mapping[str, Mapping[str, Any]]
+              ) -> tuple[list[Contact], list[Row]]:
+    """Touchdowns' ``intended`` and stored poses taken back onto the slide as it was imaged,
+    through the run's own registration of each slide (``summary.json``'s ``registration``):
+    what labflow meant on the film, in the frame of the truth's ``actual``. A slide without a
+    registration (or a refused one) stays as it is."""
+    from labflow_vision.registration import RigidMotion
+
+    back = {batch: RigidMotion.from_record(r).inverse() for batch, r in registration.items()
+            if "refused" not in r and "center_mm" in r}
+
+    def pose(batch: str, x: float, y: float, yaw: float) -> Pose:
+        motion = back.get(batch)
+        return motion.pose(Pose(x, y, yaw)) if motion is not None else Pose(x, y, yaw)
+
+    moved_contacts: list[Contact] = [
+        {**c, "intended": pose(slide_of(c), *map(float, c["intended"])).as_list()}
+        for c in contacts]
+    moved_rows: list[Row] = []
+    for r in rows:
+        p = pose(str(r["batch"]), r["x_mm"], r["y_mm"], r["yaw_deg"])
+        moved_rows.append({**r, "x_mm": p.x, "y_mm": p.y, "yaw_deg": p.theta_deg})
+    return moved_contacts, moved_rows
 
 
 def slide_of(contact: Contact) -> str:
@@ -326,14 +354,17 @@ def score_run(run_dir: Path, probe_mm: float, per_hour: float
     from labflow_sim.truth import load_slide
 
     truth = run_dir / "sim-truth"
-    contacts = read_contacts(truth)
+    contacts: list[Contact] = list(read_contacts(truth))
     store = Store(run_dir)
     try:
         centroids = {(batch, f.id): region_centroid(f.region) if f.region is not None
                      else f.centroid for batch, f in store.film_objects()}
-        measurements = list(store.measurements())
+        measurements: list[Row] = list(store.measurements())
+        registration = store.slide_records().get("registration", {})
     finally:
         store.close()
+    # Registered slides' poses are on the bed; the truth's actual poses on the slide as imaged.
+    contacts, measurements = as_imaged(contacts, measurements, registration)
     slides: dict[str, Any] = {}
 
     def truth_along(slide: str, pose: Pose) -> float:

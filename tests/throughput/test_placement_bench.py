@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # The JSON's keys, as DESIGN.md section 5 fixes them.
 KEYS = {"contacts", "placement_median_mm", "placement_p95_mm", "placement_max_mm",
         "yaw_p95_deg", "truly_valid_rate", "off_film", "overtravel_p01_mm", "overtravel_p99_mm",
-        "poor_rate", "g_ph_error_median", "per_hour"} | {"poor_left_rate"}  # and one more
+        "poor_rate", "g_ph_error_median", "per_hour"} | {"poor_left_rate", "unclaimed"}  # and more
 
 
 def line(film="A1", pose=0, intended=(0.0, 0.0, 0.0), actual=(0.0, 0.0, 0.0),
@@ -127,6 +127,7 @@ def test_a_column_from_hand_made_lines():
     # Percentiles interpolate linearly between the sorted values (positions q/100 * (n - 1)).
     assert got == pytest.approx({
         "contacts": 4,
+        "unclaimed": 0,
         "placement_median_mm": 0.25,
         "placement_p95_mm": 0.3 + 0.85 * 0.2,
         "placement_max_mm": 0.5,
@@ -140,6 +141,16 @@ def test_a_column_from_hand_made_lines():
         "g_ph_error_median": 0.02,
         "per_hour": 120.5,
     })
+
+
+def test_a_touchdown_no_measurement_claims_counts_where_it_landed_not_its_placement():
+    # A touch-off 0.4 mm from the only measurement's pose, landing off the film.
+    lines = [line(intended=(1, 0, 0), offset=(1, 0)),
+             line(pose=None, intended=(1.4, 0, 5), offset=(3, 0), margin=-0.1)]
+    got = column(lines, [row(1, 0, g_ph=1e-8)], {("0", "A1"): (0.0, 0.0)},
+                 lambda s, p: 1e-8, 100.0)
+    assert (got["contacts"], got["unclaimed"], got["off_film"]) == (2, 1, 1)
+    assert got["placement_max_mm"] == 0.0 and got["yaw_p95_deg"] == 0.0
 
 
 def test_a_reseat_that_made_a_good_contact_leaves_no_poor_one():
@@ -158,7 +169,8 @@ def test_a_column_matches_each_slides_lines_to_that_slides_films():
     # The same film name on two slides of a campaign, labflow's centroids 5 mm apart.
     lines = [line(slide="0", intended=(1, 0, 0), offset=(1, 0)),
              line(slide="1", intended=(6, 0, 0), offset=(1.4, 0))]
-    got = column(lines, [], {("0", "A1"): (0.0, 0.0), ("1", "A1"): (5.0, 0.0)}, no_truth,
+    rows = [row(1, 0, valid=False), row(6, 0, valid=False, batch="1")]
+    got = column(lines, rows, {("0", "A1"): (0.0, 0.0), ("1", "A1"): (5.0, 0.0)}, no_truth,
                  100.0)
     assert got["placement_median_mm"] == pytest.approx(0.2)
     assert got["placement_max_mm"] == pytest.approx(0.4)
@@ -185,7 +197,8 @@ def test_touchdowns_go_to_the_measurement_at_their_intended_midpoint():
 
 def test_a_touchdown_on_a_film_the_store_lacks_is_named():
     with pytest.raises(ValueError, match="0/B7"):
-        column([line(film="B7")], [], {("0", "A1"): (0.0, 0.0)}, no_truth, 100.0)
+        column([line(film="B7")], [row(0, 0, film="B7", valid=False)],
+               {("0", "A1"): (0.0, 0.0)}, no_truth, 100.0)
 
 
 def test_g_ph_is_scored_along_the_last_touchdowns_actual_line():

@@ -13,12 +13,13 @@ out: neither touches a contact.
 Scoring (pure functions of the truth lines and the stored films, so tests can give them
 hand-made inputs):
 
-* placement error: ``film_offset_true`` (where the midpoint really was, from the film's true
-  centroid) against the intended midpoint's offset from labflow's own centroid of that film
-  (from its stored region), so calibration, registration, segmentation and mechanics all count
+* placement error (over the touchdowns a measurement claims): ``film_offset_true`` (where the
+  midpoint really was, from the film's true centroid) against the intended midpoint's offset
+  from labflow's own centroid of that film (from its stored region), so calibration, registration, segmentation and mechanics all count
   (a registered slide's intended poses are first taken back onto the slide as it was imaged,
   through the run's own registration, :func:`as_imaged`: the frame of the truth's ``actual``);
-* yaw error: ``actual`` yaw - ``intended`` yaw, as an undirected line's angle (within +-90 deg);
+* yaw error (the same touchdowns): ``actual`` yaw - ``intended`` yaw, as an undirected line's
+  angle (within +-90 deg);
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;
 * poor contacts: per touchdown (``poor`` when the probe lifted), and left after re-seat: per
   measurement, its last touchdown's;
@@ -28,7 +29,8 @@ hand-made inputs):
 A touchdown belongs to the stored measurement whose pose is its ``intended`` midpoint, joined
 here from the store rather than taken from the truth's own ``film`` and ``pose`` naming, so the
 benchmark does not rest on the simulator's join; a touchdown no measurement claims keeps the
-truth's ``film``.
+truth's ``film`` and counts only where it landed (margin, overtravel, poor), since the truth
+knows only the nominal arm's intent for it.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ TRULY_VALID_MM = 0.3  # edge margin a contact must truly keep to count as truly 
 RECIPE = Path(__file__).resolve().parents[3] / "recipes" / "photoconductivity-campaign.yaml"
 ROWS = [  # table label, JSON key (DESIGN.md section 5)
     ("contacts made", "contacts"),
+    ("  of them no measurement's (touch-offs, reference re-measures)", "unclaimed"),
     ("placement error on the film, median mm", "placement_median_mm"),
     ("placement error, p95 mm", "placement_p95_mm"),
     ("placement error, max mm", "placement_max_mm"),
@@ -220,13 +223,19 @@ def column(contacts: Sequence[Contact], rows: Sequence[Row],
     A touchdown's film is the one labflow measured there (:func:`error_vectors`).
     """
     made_for = owners(contacts, rows)
-    placement = [float(np.linalg.norm(v)) for v in error_vectors(contacts, made_for, centroids)]
-    yaw = [abs(yaw_error(c)) for c in contacts]
+    # Placement and yaw are against what a measurement meant: a touchdown that none claims (a
+    # touch-off for the height map, an LED reference re-measure) has no pose of labflow's to
+    # compare with (the truth only knows the nominal arm's), so only where it landed counts.
+    owned = [(c, r) for c, r in zip(contacts, made_for, strict=True) if r is not None]
+    placement = [float(np.linalg.norm(v)) for v in error_vectors(
+        [c for c, _ in owned], [r for _, r in owned], centroids)]
+    yaw = [abs(yaw_error(c)) for c, _ in owned]
     margin = np.array([float(c["edge_margin_mm"]) for c in contacts])
     overtravel = [float(c["overtravel_mm"]) for c in contacts]
     n = len(contacts)
     return {
         "contacts": n,
+        "unclaimed": n - len(owned),
         "placement_median_mm": _stat(placement),
         "placement_p95_mm": _stat(placement, 95),
         "placement_max_mm": _stat(placement, largest=True),

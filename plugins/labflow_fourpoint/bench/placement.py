@@ -16,8 +16,9 @@ hand-made inputs):
 * placement error (over the touchdowns a measurement claims): ``film_offset_true`` (where the
   midpoint really was, from the film's true centroid) against the intended midpoint's offset
   from labflow's own centroid of that film (from its stored region), so calibration,
-  registration, segmentation and mechanics all count (a registered slide's intended poses are first taken back onto the slide as it was imaged,
-  through the run's own registration, :func:`as_imaged`: the frame of the truth's ``actual``);
+  registration, segmentation and mechanics all count (a registered slide's intended poses are
+  first taken back onto the slide as it was imaged, through the run's own registration,
+  :func:`as_imaged`: the frame of the truth's ``actual``);
 * yaw error (the same touchdowns): ``actual`` yaw - ``intended`` yaw, as an undirected line's
   angle (within +-90 deg);
 * truly valid: ``edge_margin_mm`` >= 0.3; off the film: ``edge_margin_mm`` < 0;

@@ -129,3 +129,20 @@ def test_real_time_serving_keeps_pace_with_the_wall_clock(tmp_path):
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=20)
     assert 0.4 < wall < 1.5  # never faster than the modelled 0.45 s; a loaded host may lag
+
+
+def test_an_unclaimed_touchdown_at_a_measured_command_is_scored_against_that_pose():
+    # With the arm model on, a touchdown's nominal intent is not its pose; an LED reference
+    # re-measure (no measurement of its own) revisits a claimed pose at the same yaw, a
+    # backlash's reach from its first command, and takes that pose; on another slide, or at
+    # another yaw, it keeps its nominal intent.
+    from labflow.geometry import Pose
+    from labflow_sim.lab import SimLab
+
+    lab = SimLab()
+    meant = Pose(30.0, 20.0, 12.0)
+    lab._meant = [("0", Pose(30.3, 20.1, 11.2), meant)]
+    assert lab._meant_for("0", Pose(30.35, 20.05, 11.2)) == meant
+    for batch, nominal in (("1", Pose(30.35, 20.05, 11.2)), ("0", Pose(30.35, 20.05, 14.0)),
+                           ("0", Pose(30.8, 20.1, 11.2))):
+        assert lab._meant_for(batch, nominal) == nominal

@@ -1,7 +1,9 @@
 # The paper's campaign (3,025 curves in 24 hours) on the simulated lab: slide after slide (each
 # a new seed, a new experimental cycle), 29 slides x 35 films x 3 poses, 3,045 contacts asked
-# for. Many simulated drops are too small for three contacts, so 1,975 are measured, in 52,900
-# simulated seconds (14.7 hours; docs/benchmarks.md, "The campaign recipe"). Each slide is
+# for. On the small-drops slides it had before issue 21, 1,975 were measured in 52,900
+# simulated seconds (docs/benchmarks.md, "The campaign recipe"); on today's slides, with every
+# correction on, its 29 slides made 3,280 touchdowns at 130.5 measurements an hour, about 24
+# simulated hours (docs/benchmarks.md, "The whole campaign, realistic bench"). Each slide is
 # imaged at the camera station while the one before it is still being measured, so vision,
 # pose prediction and planning of slide n+1 overlap the measurement of slide n; the load_slide
 # stage exchanges the slides (here the simulated lab, 30 s each; on a bench the operator-slides

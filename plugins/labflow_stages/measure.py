@@ -5,10 +5,10 @@ and the contacts already accepted on that film; a pose that fails is never touch
 stored as skipped with its reason; so is every pose of a plan that carries a ``refusal`` (a
 slide that could not be registered on the bed). Targets with a committed measurement (a
 resumed run) are skipped without moving. An effector with ``prepare_plan(poses)`` is handed
-the poses still to measure before the first of them (the fourpoint probe's touch-off height
-map). :class:`~labflow.protocols.Unplaced` items (contacts asked for that no pose fitted) are
-kept with the batch's targets, so ``summary.json`` counts them. After a plan's last target, an
-effector with ``plan_done(batch)`` hears that its slide is done.
+the poses still to measure that the check accepts, before the first of them (the fourpoint
+probe's touch-off height map). :class:`~labflow.protocols.Unplaced` items (contacts asked for
+that no pose fitted) are kept with the batch's targets, so ``summary.json`` counts them. After
+a plan's last target, an effector with ``plan_done(batch)`` hears that its slide is done.
 """
 
 from __future__ import annotations
@@ -102,16 +102,19 @@ class MeasureStage:
             contact_mm=rules.contact_length if rules else None,
             stage="measure",
         )
-        todo = [t.pose for t in targets if (t.film, t.index) not in done]
+        # Judged for every target, done or not and in order, so a resumed run accepts the same
+        # poses; judged before anything moves, so preparing touches only poses that may be.
+        accepted: dict[str, list[Pose]] = {}
+        refusals = [plan.refusal or _refusal(t, films.get((plan.batch, t.film)), accepted, rules)
+                    for t in targets]
+        todo = [t.pose for t, refusal in zip(targets, refusals, strict=True)
+                if not refusal and (t.film, t.index) not in done]
         prepare = getattr(ctx.effector, "prepare_plan", None)
-        if prepare is not None and todo and not plan.refusal:  # never touch a refused slide
+        if prepare is not None and todo:
             await ctx.checkpoint()
             await prepare(todo)  # e.g. a touch-off height map of this slide
-        accepted: dict[str, list[Pose]] = {}
-        for target in targets:
+        for target, refusal in zip(targets, refusals, strict=True):
             film = films.get((plan.batch, target.film))
-            # Judged for every target, done or not, so a resumed run accepts the same poses.
-            refusal = plan.refusal or _refusal(target, film, accepted, rules)
             if (target.film, target.index) in done:
                 continue
             await ctx.checkpoint()

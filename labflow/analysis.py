@@ -73,6 +73,15 @@ class AnalysisHub:
         for film in planned:
             self._check_film(batch, film)
 
+    def extend(self, batch: str, targets: Sequence[Target]) -> None:
+        """Targets added to a batch's plan (a contact policy's extra contacts): their film is
+        complete again only once they are measured too, and so is the slide."""
+        if not self.analysers or batch not in self._planned:
+            return
+        for t in targets:
+            self._planned[batch].setdefault(t.film, set()).add(t.index)
+            self._done_films.discard((batch, t.film))
+
     def measured(self, batch: str, m: Measurement) -> None:
         if not self.analysers or batch not in self._planned:
             return
@@ -123,6 +132,8 @@ class AnalysisHub:
         return task
 
     async def _film(self, batch: str, film: Film, ms: list[Measurement]) -> None:
+        if len(ms) < len(self._planned[batch].get(film.id, ())):
+            return  # targets were added before it started: it runs again once they are done
         for name, analyser in list(self.analysers.items()):
             if not isinstance(analyser, AnalysesFilms) or name in self.detached:
                 continue
@@ -133,6 +144,8 @@ class AnalysisHub:
 
     async def _slide(self, batch: str, film_tasks: list[asyncio.Task]) -> None:
         await asyncio.gather(*film_tasks, return_exceptions=True)  # film events go first
+        if not all((batch, f) in self._done_films for f in self._planned.get(batch, {})):
+            return  # targets were added meanwhile: the slide completes again later
         films = [f for f in self._films[batch].values() if f.id in self._planned[batch]]
         ms = [m for per in self._measured[batch].values() for m in per.values()]
         for name, analyser in list(self.analysers.items()):

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from labflow.protocols import (
         AnalyserFactory,
         Command,
+        ContactPolicyFactory,
         DeviceFactory,
         EndEffectorFactory,
         Measurement,
@@ -106,6 +107,16 @@ def labflow_register_stages() -> Mapping[str, StageFactory]:
     The factory is called when the recipe is compiled, before any device is touched (a dry
     run calls it too). A stage may declare :class:`~labflow.protocols.Describable`,
     :class:`~labflow.protocols.Estimable` and :class:`~labflow.protocols.PlansContacts`.
+    """
+
+
+@hookspec
+def labflow_register_contact_policies() -> Mapping[str, ContactPolicyFactory]:
+    """Contact-policy factories: ``factory(**options) -> ContactPolicy``.
+
+    The ``measure`` stage's ``adaptive: {policy: NAME, options: {...}}`` asks the policy,
+    once a film's planned contacts are measured, for the extra contacts it wants there
+    (:class:`~labflow.protocols.ContactPolicy`).
     """
 
 

@@ -22,6 +22,7 @@ from labflow.protocols import (
     AnalyserFactory,
     Command,
     Configurable,
+    ContactPolicyFactory,
     DeviceFactory,
     EndEffectorFactory,
     PlannerFactory,
@@ -46,6 +47,7 @@ KINDS: dict[str, str] = {
     "analyser": "labflow_register_analysers",
     "sink": "labflow_register_sinks",
     "stage": "labflow_register_stages",
+    "contact_policy": "labflow_register_contact_policies",
     "command": "labflow_register_commands",
     "benchmark": "labflow_register_benchmarks",
 }
@@ -123,6 +125,8 @@ class Registry:
     def get(self, kind: Literal["sink"], name: str) -> SinkFactory: ...
     @overload
     def get(self, kind: Literal["stage"], name: str) -> StageFactory: ...
+    @overload
+    def get(self, kind: Literal["contact_policy"], name: str) -> ContactPolicyFactory: ...
     @overload
     def get(self, kind: Literal["command", "benchmark"], name: str) -> Command: ...
     @overload

@@ -102,6 +102,9 @@ class Plan:
     # When set, no target may be touched (e.g. the slide could not be registered on the bed):
     # the measure stage stores each as skipped with this reason.
     refusal: str = ""
+    # The planner that made the plan, for targets added on the way (adaptive contacts):
+    # ``replan(here, targets)`` returns them in the order to visit them from ``here``.
+    replan: Callable[[Pose, Sequence[Target]], list[Target]] | None = None
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,8 @@ class Measurement:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     t_sim: float = 0.0
     t_wall: float = 0.0
+    # An extra contact that a contact policy asked for (after the film's planned ones).
+    adaptive: bool = False
 
 
 @dataclass(frozen=True)
@@ -319,6 +324,37 @@ class Command(Protocol):
     def run(self, args: argparse.Namespace) -> int: ...
 
 
+Placer = Callable[[int], list[Pose]]  # place(n): up to n valid extra poses (robot mm)
+
+
+@dataclass(frozen=True)
+class FilmEvidence:
+    """What a contact policy sees of one film once its planned contacts are measured.
+
+    ``slide`` holds the other films of the same slide measured so far, each with its
+    committed contacts: the raw material of the slide's trend.
+    """
+
+    film: Film
+    measurements: Sequence[Measurement]
+    slide: Sequence[tuple[Film, Sequence[Measurement]]] = ()
+    batch: str = "0"
+
+
+@runtime_checkable
+class ContactPolicy(Protocol):
+    """Decides whether a film deserves contacts beyond its planned ones, and where.
+
+    ``place(n)`` returns up to ``n`` poses (robot mm) that are valid on the film's region and
+    against every contact already on it, and against each other; a policy picks from them (or
+    returns any poses of its own: the measure stage re-checks each before it is touched).
+    Return at most ``max_extra`` poses, or none.
+    """
+
+    def extra_contacts(self, evidence: FilmEvidence, place: Placer,
+                       max_extra: int) -> list[Pose]: ...
+
+
 # --- What a running stage sees --------------------------------------------------------------
 
 
@@ -348,6 +384,9 @@ class StageContext(Protocol):
     def record_films(self, batch: str, films: Sequence[Film]) -> None: ...
     def record_targets(self, batch: str, targets: Sequence[Target],
                        unplaced: Sequence[Unplaced] = ()) -> list[Target]: ...
+    def append_targets(self, batch: str, film: str, poses: Sequence[Pose]) -> list[Target]: ...
+    def extra_targets(self, batch: str) -> dict[str, list[int]]: ...
+    def committed(self, batch: str) -> list[Measurement]: ...
     def done(self, batch: str) -> set[tuple[str, int]]: ...
     def set_total(self, n: int) -> None: ...
     def add_total(self, n: int) -> None: ...
@@ -471,3 +510,4 @@ PlannerFactory = Callable[..., Planner]
 AnalyserFactory = Callable[..., Analyser]
 SinkFactory = Callable[..., Sink]  # factory(run: RunInfo, **params)
 StageFactory = Callable[..., Stage]
+ContactPolicyFactory = Callable[..., ContactPolicy]  # factory(**options)

@@ -205,10 +205,10 @@ class Store:
         ]
 
     def targets(self, batch: str) -> list[Target]:
-        """The batch's planned targets (poses to touch), in the order to visit them."""
+        """The batch's targets to touch, planned and extra, in the order they were kept."""
         rows = self._rows(
-            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? AND status = 'planned' "
-            "ORDER BY seq", (batch,)
+            "SELECT film, idx, x, y, yaw FROM targets WHERE batch = ? "
+            "AND status IN ('planned', 'extra') ORDER BY seq", (batch,)
         )
         return [Target(f, i, Pose(x, y, yaw)) for f, i, x, y, yaw in rows]
 
@@ -249,6 +249,47 @@ class Store:
                         (batch, seq, u.film, idx, pose.x, pose.y, pose.theta_deg, u.reason))
                     seq += 1
         return list(targets)
+
+    def append_targets(self, batch: str, film: str, poses: Sequence[Pose]) -> list[Target]:
+        """Keep a contact policy's decision on one film, before any of it is measured: its
+        extra poses as targets (status ``extra``, indices after the film's others, kept
+        after the batch's other targets), and that the film was decided, even with none; all
+        in one transaction.
+
+        So a resumed run measures each extra contact once and never asks again for a film
+        already decided: a film decided already keeps its first decision (its extras are
+        returned).
+        """
+        decided = self.extra_targets(batch)
+        if film in decided:
+            return [t for t in self.targets(batch) if t.film == film and t.index in decided[film]]
+        with self._tx() as run:
+            ((seq,),) = run("SELECT COALESCE(MAX(seq), -1) + 1 FROM targets WHERE batch = ?",
+                            (batch,))
+            ((idx,),) = run(
+                "SELECT COALESCE(MAX(idx), -1) + 1 FROM (SELECT idx FROM targets WHERE batch = ? "
+                "AND film = ? UNION SELECT idx FROM measurements WHERE batch = ? AND film = ?) "
+                "AS taken", (batch, film, batch, film))
+            added = [Target(film, int(idx) + i, pose) for i, pose in enumerate(poses)]
+            for i, t in enumerate(added):
+                run("INSERT INTO targets VALUES (?, ?, ?, ?, ?, ?, ?, 'extra', NULL)",
+                    (batch, int(seq) + i, t.film, t.index, t.pose.x, t.pose.y, t.pose.theta_deg))
+            run("INSERT INTO meta (key, value) VALUES (?, ?)",
+                (_decision_key(batch, film), json.dumps([t.index for t in added])))
+        return added
+
+    def extra_targets(self, batch: str) -> dict[str, list[int]]:
+        """The films of ``batch`` a contact policy has decided on, each with the pose
+        indices of its extra targets (none: the policy wanted no more there)."""
+        prefix = _decision_key(batch, "")
+        rows = self._rows("SELECT key, value FROM meta WHERE key LIKE ?", (_DECISIONS + "%",))
+        return {key[len(prefix):]: json.loads(value) for key, value in rows
+                if key.startswith(prefix)}
+
+    def _extra_keys(self) -> set[tuple[str, str, int]]:
+        """(batch, film, pose index) of every extra target."""
+        rows = self._rows("SELECT batch, film, idx FROM targets WHERE status = 'extra'")
+        return {(b, f, int(i)) for b, f, i in rows}
 
     # --- measurements -----------------------------------------------------------------------
 
@@ -292,6 +333,7 @@ class Store:
             "SELECT id, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim "
             "FROM measurements ORDER BY id"
         )
+        extra = self._extra_keys()
         for mid, batch, film, idx, x, y, yaw, status, valid, reason, fields, t_sim in rows:
             row = {
                 "id": mid,
@@ -306,6 +348,7 @@ class Store:
                 "reason": reason or "",
                 "fields": json.loads(fields),
                 "t_sim": t_sim,
+                "adaptive": (batch, film, int(idx)) in extra,
             }
             if with_arrays:
                 row["arrays"] = self.arrays(mid)
@@ -317,7 +360,7 @@ class Store:
             Measurement(
                 film=r["film"], pose_index=r["pose"], pose=Pose(r["x_mm"], r["y_mm"], r["yaw_deg"]),
                 status=r["status"], valid=r["valid"], reason=r["reason"], fields=r["fields"],
-                arrays=r["arrays"], t_sim=r["t_sim"] or 0.0,
+                arrays=r["arrays"], t_sim=r["t_sim"] or 0.0, adaptive=r["adaptive"],
             )
             for r in self.measurements(with_arrays=True)
             if batch is None or r["batch"] == batch
@@ -355,9 +398,10 @@ class Store:
     def counts(self) -> dict[str, int]:
         """What the run asked for and what became of it.
 
-        ``planned`` (every contact asked for) = ``measurements`` (touched: measured, flagged
-        or failed) + ``skipped`` (refused before touchdown) + ``unplaced`` (no valid pose
-        fitted) + ``pending`` (not reached yet: 0 once a run has finished).
+        ``planned`` (every contact asked for, extra contacts of a contact policy included) =
+        ``measurements`` (touched: measured, flagged or failed) + ``skipped`` (refused before
+        touchdown) + ``unplaced`` (no valid pose fitted) + ``pending`` (not reached yet: 0
+        once a run has finished). ``extra_contacts`` counts the policy's extras.
         """
         by_status = dict(self._rows("SELECT status, COUNT(*) FROM measurements GROUP BY status"))
         ((valid,),) = self._rows("SELECT COALESCE(SUM(valid), 0) FROM measurements")
@@ -381,6 +425,7 @@ class Store:
             "pending": int(planned) - touched - skipped - unplaced,
             "flagged_contacts": int(by_status.get("flagged", 0)),
             "failed": int(by_status.get("failed", 0)),
+            "extra_contacts": int(by_target.get("extra", 0)),
         }
 
     # --- export -----------------------------------------------------------------------------
@@ -437,6 +482,13 @@ class Store:
     def _tx(self) -> Any:
         """All or nothing: ``with self._tx() as run: run(sql, params)``."""
         return self.backend.transaction()
+
+
+_DECISIONS = "adaptive/"  # meta keys: a contact policy's decision per (batch, film)
+
+
+def _decision_key(batch: str, film: str) -> str:
+    return f"{_DECISIONS}{json.dumps(batch)}/{film}"
 
 
 def _jsonable(fields: dict[str, Any]) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labflow.errors import StageError
+from labflow.geometry import Pose
 from labflow.protocols import Event, Film, Measurement, Target, Unplaced
 
 if TYPE_CHECKING:
@@ -70,6 +71,21 @@ class EngineContext:
         recorded = self._engine.store.record_targets(batch, targets, unplaced)
         self._engine.analysis.targets(batch, recorded)
         return recorded
+
+    def append_targets(self, batch: str, film: str, poses: Sequence[Pose]) -> list[Target]:
+        """Keep a contact policy's extra poses for one film as targets (none: it wanted no
+        more), in the store before any of them is measured; returns them, indexed."""
+        recorded = self._engine.store.append_targets(batch, film, poses)
+        self._engine.analysis.extend(batch, recorded)
+        return recorded
+
+    def extra_targets(self, batch: str) -> dict[str, list[int]]:
+        """The films already decided by a contact policy, with their extra pose indices."""
+        return self._engine.store.extra_targets(batch)
+
+    def committed(self, batch: str) -> list[Measurement]:
+        """The batch's committed measurements, from earlier sessions too (arrays included)."""
+        return self._engine.store.measurement_objects(batch)
 
     def done(self, batch: str) -> set[tuple[str, int]]:
         return self._engine.store.done(batch)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from functools import partial
 from typing import Annotated, Any
 
 import numpy as np
@@ -84,6 +85,7 @@ class PlanStage:
                 continue
             start = await device.position() if device is not None else Pose(*self.params.start)
             plan = await asyncio.to_thread(self.plan, item, start, model)
+            plan.replan = partial(self.replan, model)  # for contacts added on the way
             await ctx.publish("plan", batch=item.batch, targets=plan.targets,
                               length_mm=plan.length_mm, travel_s=plan.travel_s, stage="plan")
             await emit(plan)
@@ -115,3 +117,15 @@ class PlanStage:
             travel_s=path_length(model.matrix_for(poses, "time"), order),
             compute_s=compute, films=films.films, batch=films.batch,
         )
+
+    def replan(self, model: CostModel, here: Pose, targets: Sequence[Target]) -> list[Target]:
+        """``targets`` in the order to visit them from ``here``, by this stage's planner and
+        cost model (the measure stage re-plans the rest of a path when a contact policy adds
+        contacts on the way)."""
+        for t in targets:
+            if not t.pose.is_finite():
+                raise ValueError(f"film '{t.film}' pose {t.index} is not finite: {t.pose}")
+        if not targets:
+            return []
+        poses = np.array([here.as_list()] + [t.pose.as_list() for t in targets])
+        return [targets[i] for i in self.planner.plan(model.matrix(poses))]

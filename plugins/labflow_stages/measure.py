@@ -9,6 +9,11 @@ the poses still to measure that the check accepts, before the first of them (the
 probe's touch-off height map). :class:`~labflow.protocols.Unplaced` items (contacts asked for
 that no pose fitted) are kept with the batch's targets, so ``summary.json`` counts them. After
 a plan's last target, an effector with ``plan_done(batch)`` hears that its slide is done.
+
+With ``adaptive: {policy: NAME, max_extra: N}`` a contact policy
+(:class:`~labflow.protocols.ContactPolicy`) is asked, once a film's planned contacts are all
+committed, for extra contacts there (:mod:`labflow_stages.adaptive`). They are kept in the
+store before any of them is touched, and the rest of the path is re-planned with them.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from labflow.geometry import Pose, check_contact
 from labflow.protocols import (
@@ -28,10 +33,13 @@ from labflow.protocols import (
     Target,
     Unplaced,
 )
+from labflow_stages.adaptive import Adaptive, AdaptiveParams
 
 
 class MeasureParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    adaptive: AdaptiveParams | None = Field(
+        None, description="extra contacts where a contact policy asks for them (off: none)")
 
 
 class MeasureStage:
@@ -39,9 +47,15 @@ class MeasureStage:
 
     Params = MeasureParams
 
+    def __init__(self, adaptive: AdaptiveParams | dict[str, Any] | None = None) -> None:
+        self.adaptive = (None if adaptive is None
+                         else AdaptiveParams.model_validate(adaptive))
+
     def describe(self, graph: Any) -> str:
         eff = graph.recipe.effector
-        return f"each target with {eff.plugin}" if eff else "no effector declared"
+        what = f"each target with {eff.plugin}" if eff else "no effector declared"
+        a = self.adaptive
+        return what + (f", up to {a.max_extra} extra per film ({a.policy})" if a else "")
 
     def estimate_s(self, graph: Any) -> float | None:
         per_contact = graph.effector_estimate_s()
@@ -60,6 +74,7 @@ class MeasureStage:
             raise ValueError("the measure stage needs an 'effector' in the recipe")
         if inbox is None:
             raise ValueError("the measure stage needs an upstream stage that plans targets")
+        adaptive = Adaptive(self.adaptive, ctx) if self.adaptive else None
         films: dict[tuple[str, str], Film] = {}
         unplaced: dict[str, list[Unplaced]] = {}  # by batch, until its plan arrives
         async for item in inbox:
@@ -70,7 +85,8 @@ class MeasureStage:
             elif isinstance(item, Plan):
                 if item.films:
                     await self._add_films(ctx, item.batch, item.films, None, films)
-                await self._measure_plan(ctx, item, films, unplaced.pop(item.batch, []), emit)
+                await self._measure_plan(ctx, item, films, unplaced.pop(item.batch, []), emit,
+                                         adaptive)
 
     async def _add_films(
         self, ctx: Any, batch: str, new: list[Film], image: Any, films: dict[tuple[str, str], Film]
@@ -89,6 +105,7 @@ class MeasureStage:
         films: dict[tuple[str, str], Film],
         unplaced: list[Unplaced],
         emit: Callable[[Any], Awaitable[None]],
+        adaptive: Adaptive | None = None,
     ) -> None:
         targets = ctx.record_targets(plan.batch, plan.targets, unplaced)
         done = ctx.done(plan.batch)
@@ -105,19 +122,26 @@ class MeasureStage:
         # Judged for every target, done or not and in order, so a resumed run accepts the same
         # poses; judged before anything moves, so preparing touches only poses that may be.
         accepted: dict[str, list[Pose]] = {}
-        refusals = [plan.refusal or _refusal(t, films.get((plan.batch, t.film)), accepted, rules)
-                    for t in targets]
-        todo = [t.pose for t, refusal in zip(targets, refusals, strict=True)
-                if not refusal and (t.film, t.index) not in done]
+        refusals = {(t.film, t.index): plan.refusal or _refusal(
+                        t, films.get((plan.batch, t.film)), accepted, rules)
+                    for t in targets}
+        todo = [t.pose for t in targets
+                if not refusals[t.film, t.index] and (t.film, t.index) not in done]
         prepare = getattr(ctx.effector, "prepare_plan", None)
         if prepare is not None and todo:
             await ctx.checkpoint()
             await prepare(todo)  # e.g. a touch-off height map of this slide
-        for target, refusal in zip(targets, refusals, strict=True):
+        slide = None
+        if adaptive is not None and not plan.refusal:
+            slide = adaptive.slide(plan, targets, done, films, refusals)
+        queue = [t for t in targets if (t.film, t.index) not in done]
+        if slide is not None and done:  # a resumed run: films left undecided, extras pending
+            queue = slide.resume(queue)
+        while queue:
+            target = queue.pop(0)
             film = films.get((plan.batch, target.film))
-            if (target.film, target.index) in done:
-                continue
             await ctx.checkpoint()
+            refusal = refusals[target.film, target.index]
             if refusal:
                 m = Measurement(
                     film=target.film,
@@ -129,7 +153,17 @@ class MeasureStage:
                 )
             else:
                 m = await ctx.effector.measure(film, target.pose, target.index)
+            if slide is not None:
+                m.adaptive = slide.is_extra(target)
             await ctx.record(plan.batch, m)
+            if slide is not None:
+                # At once, with nothing awaited since the record: the analysis of a film that
+                # gets extra contacts waits for them.
+                added = slide.measured(target, m)
+                if added:
+                    refusals.update({(t.film, t.index): "" for t in added})
+                    queue = slide.replan(target.pose, queue + added)
+                    await slide.publish(added, target.pose, queue)
             await emit(m)
         done_hook = getattr(ctx.effector, "plan_done", None)
         if done_hook is not None:  # an effector that keeps per-slide state (a reference)

@@ -1,0 +1,134 @@
+"""Adaptive contacts in the measure stage: a contact policy's extra contacts are kept before
+they are measured, measured once (across a resume too), re-planned, and counted.
+
+The runs use the demo lab with a contact policy from a test plugin (a real pluggy plugin), so
+the policy's answer is known; the built-in policies are in tests/adaptive/.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+
+from labflow import hookimpl
+from labflow.engine import State
+from labflow.geometry import Pose
+from labflow.recipe import RecipeError
+from labflow.store import Store
+
+STAGES = """  - {stage: demo-targets, params: {k: 2, radius_mm: 8}}
+  - {stage: measure, params: {adaptive: %s}}"""
+ADAPTIVE = "{policy: above-below, max_extra: 3, options: {films: [A1, B2]}}"
+
+
+class AboveBelow:
+    """Asks for three poses on the films it is told: above and below the centre, and one
+    far outside the film (which the stage must drop)."""
+
+    def __init__(self, films: list[str] = ()) -> None:
+        self.films = set(films)
+        self.seen: list[tuple[str, int]] = []
+
+    def extra_contacts(self, evidence, place, max_extra):
+        film = evidence.film
+        self.seen.append((film.id, len(evidence.measurements)))
+        if film.id not in self.films:
+            return []
+        cx, cy = film.centroid
+        return [Pose(cx, cy + 4, 0.0), Pose(cx + 100, cy, 0.0), Pose(cx, cy - 4, 0.0)]
+
+
+class PolicyPlugin:
+    """Registers the policy; keeps every stored measurement, and stops the run (as a second
+    Ctrl-C would) once contact ``stop_at`` (film, index) is stored."""
+
+    def __init__(self, stop_at: tuple[str, int] | None = None) -> None:
+        self.made: list[AboveBelow] = []
+        self.stored: list = []
+        self.stop_at, self.engine = stop_at, None
+
+    @hookimpl
+    def labflow_measurement_stored(self, run, measurement):
+        self.stored.append(measurement)
+        if (measurement.film, measurement.pose_index) == self.stop_at:
+            self.engine.stop_now()
+
+    @hookimpl
+    def labflow_register_contact_policies(self):
+        def factory(**options):
+            policy = AboveBelow(**options)
+            self.made.append(policy)
+            return policy
+        return {"above-below": factory}
+
+
+def rows(run_dir, sql):
+    db = sqlite3.connect(run_dir / "store.sqlite")
+    try:
+        return db.execute(sql).fetchall()
+    finally:
+        db.close()
+
+
+def test_a_policy_from_a_plugin_adds_contacts_on_the_films_it_asks_for(
+        run_recipe, small_demo, tmp_path):
+    plugin = PolicyPlugin()
+    outcome, engine = run_recipe(small_demo(stages=STAGES % ADAPTIVE), extra=[plugin])
+    s = outcome.summary
+    assert outcome.state is State.FINISHED, s.get("error")
+    # Six films x 2 planned, plus two kept of three asked for on each of A1 and B2.
+    assert (s["planned"], s["extra_contacts"], s["measurements"]) == (16, 4, 16)
+    assert s["measurements"] + s["skipped"] + s["unplaced"] + s["pending"] == s["planned"]
+    (policy,) = plugin.made
+    # Asked once per film, when its two planned contacts were in.
+    assert sorted(policy.seen) == sorted((f, 2) for f in ["A1", "A2", "A3", "B1", "B2", "B3"])
+    extra = rows(tmp_path / "run", "SELECT film, idx FROM targets WHERE status = 'extra'")
+    assert sorted(extra) == [("A1", 2), ("A1", 3), ("B2", 2), ("B2", 3)]
+    # Marked as they were stored, and in what the store gives back.
+    assert sorted((m.film, m.pose_index) for m in plugin.stored if m.adaptive) == sorted(extra)
+    store = Store(tmp_path / "run")
+    marked = [(r["film"], r["pose"]) for r in store.measurements() if r["adaptive"]]
+    objects = [(m.film, m.pose_index) for m in store.measurement_objects() if m.adaptive]
+    store.close()
+    assert sorted(marked) == sorted(objects) == sorted(extra)
+    # Inside the film and clear of its other contacts: above and below the centre.
+    for m in plugin.stored:
+        if m.adaptive:
+            film = next(f for f in engine.graph.layout if f.id == m.film)
+            assert abs(m.pose.x - (10 + 10 * (film.col or 0))) < 1e-9
+            assert abs(abs(m.pose.y - (10 + 10 * (film.row or 0))) - 4) < 1e-9
+
+
+def test_extra_contacts_kept_before_a_stop_are_measured_once_on_resume(
+        run_recipe, small_demo, tmp_path):
+    text = small_demo(stages=STAGES % ADAPTIVE)
+    run_dir = tmp_path / "run"
+    plugin = PolicyPlugin(stop_at=("A1", 1))
+    stopped, _ = run_recipe(text, extra=[plugin], run_dir=run_dir,
+                            setup=lambda e: setattr(plugin, "engine", e))
+    s = stopped.summary
+    assert stopped.state is State.STOPPED
+    # A1's extras were kept when its last planned contact was stored, none measured yet.
+    assert s["extra_contacts"] == 2 and s["pending"] > 0
+    assert rows(run_dir, "SELECT COUNT(*) FROM measurements WHERE film = 'A1' AND idx >= 2"
+                ) == [(0,)]
+    resumed, _ = run_recipe(text, extra=[PolicyPlugin()], run_dir=run_dir, resume=True)
+    r = resumed.summary
+    assert resumed.state is State.FINISHED, r.get("error")
+    assert (r["planned"], r["extra_contacts"], r["measurements"], r["pending"]) == (16, 4, 16, 0)
+    # Each contact exactly once; A1's extras in the second session.
+    per_contact = rows(run_dir, "SELECT film, idx, COUNT(*), MAX(session) FROM measurements "
+                                "GROUP BY film, idx")
+    assert len(per_contact) == 16 and all(n == 1 for _, _, n, _ in per_contact)
+    assert {(f, i): sess for f, i, _, sess in per_contact}[("A1", 2)] == 2
+
+
+def test_a_bad_policy_name_is_one_clear_line(run_recipe, small_demo):
+    text = small_demo(stages=STAGES % "{policy: dissagreement}")
+    with pytest.raises(RecipeError) as err:
+        run_recipe(text)
+    message = str(err.value)
+    assert "unknown contact policy 'dissagreement'" in message
+    assert "did you mean 'disagreement'" in message
+    assert "\n" not in message.strip() and "Error" not in message

@@ -326,16 +326,30 @@ class Verdict:
         return self.ok
 
 
+def _closest_too_near(
+    a: np.ndarray, b: np.ndarray, others: Sequence[Pose], rules: ContactRules
+) -> tuple[int, float] | None:
+    """The first of ``others`` closer to segment ``ab`` than the separation rule, and its gap."""
+    ends = [o.endpoints(rules.contact_length) for o in others]
+    starts, stops = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
+    gaps = segment_distance(a, b, starts, stops)
+    close = np.flatnonzero(gaps < rules.min_separation - _EPS)
+    return (int(close[0]), float(gaps[close[0]])) if len(close) else None
+
+
 def check_contact(
     pose: Pose,
     region: Region,
     others: Sequence[Pose] = (),
     rules: ContactRules = DEFAULT_RULES,
+    *,
+    fixed: Sequence[Pose] = (),
 ) -> Verdict:
     """Check one contact against its film's region, the yaw range and other contacts.
 
-    ``pose``, ``region`` and ``rules`` must share one length unit (see
-    :meth:`ContactRules.in_units`).
+    ``fixed`` are contacts already on the film (made earlier): the pose must clear them just
+    as it clears ``others``; a failure names which. ``pose``, ``region`` and ``rules`` must
+    share one length unit (see :meth:`ContactRules.in_units`).
     """
     if not pose.is_finite():
         return Verdict(False, "pose is not finite")
@@ -348,30 +362,32 @@ def check_contact(
         return Verdict(False, "contact leaves the film")
     if clear < rules.edge_clearance - _EPS:
         return Verdict(False, f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})")
-    if others:
-        ends = [o.endpoints(rules.contact_length) for o in others]
-        starts, stops = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
-        gaps = segment_distance(a, b, starts, stops)
-        close = np.flatnonzero(gaps < rules.min_separation - _EPS)
-        if len(close):
-            i = int(close[0])
+    for group, name in ((fixed, "fixed contact"), (others, "contact")):
+        near = _closest_too_near(a, b, group, rules) if group else None
+        if near:
             return Verdict(
-                False, f"contact {gaps[i]:.3g} from contact {i} (needs {rules.min_separation:g})"
+                False, f"contact {near[1]:.3g} from {name} {near[0]} "
+                f"(needs {rules.min_separation:g})"
             )
     return Verdict(True)
 
 
 def check_contacts(
-    poses: Sequence[Pose], region: Region, rules: ContactRules = DEFAULT_RULES
+    poses: Sequence[Pose],
+    region: Region,
+    rules: ContactRules = DEFAULT_RULES,
+    fixed: Sequence[Pose] = (),
 ) -> list[Verdict]:
     """Check a film's contacts in order: each must clear the ones accepted before it.
 
     Of two contacts that are too close, the earlier stays valid, as it would be measured first.
+    ``fixed`` are contacts already on the film: every pose must clear them too; they are not
+    judged themselves and get no verdict.
     """
     accepted: list[Pose] = []
     verdicts = []
     for pose in poses:
-        verdict = check_contact(pose, region, accepted, rules)
+        verdict = check_contact(pose, region, accepted, rules, fixed=fixed)
         if verdict:
             accepted.append(pose)
         verdicts.append(verdict)

@@ -256,9 +256,19 @@ class Segmenter(Protocol):
 
 @runtime_checkable
 class PosePredictor(Protocol):
-    """Predicts up to k contact poses per binary mask, in the mask's pixels."""
+    """Predicts up to k contact poses per binary mask, in the mask's pixels.
 
-    def predict(self, masks: Sequence[np.ndarray], k: int) -> list[list[Pose]]: ...
+    ``fixed`` (optional to support): per mask, contacts already on that film, in its pixels.
+    Then the k poses are new ones, each valid on the film and clear of every fixed one and of
+    each other under :func:`labflow.geometry.check_contacts`; fixed poses are never returned.
+    A predictor without the argument serves normal prediction only (``labflow.placing`` says
+    so in one line when asked to place beside fixed contacts).
+    """
+
+    def predict(
+        self, masks: Sequence[np.ndarray], k: int,
+        fixed: Sequence[Sequence[Pose]] | None = None,
+    ) -> list[list[Pose]]: ...
 
 
 @runtime_checkable

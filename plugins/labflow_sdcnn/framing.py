@@ -12,12 +12,13 @@ the signed distance field, the measurable area and its Gaussian-smoothed prior.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from labflow.geometry import ContactRules, MaskRegion, PixelFrame
+from labflow.geometry import ContactRules, MaskRegion, PixelFrame, Pose
 
 GRID = 64  # canonical square side, px
 LOSS_GRID = 32  # the loss renders at half the canonical resolution: as accurate, 4x cheaper
@@ -57,6 +58,14 @@ class Framed:
     def to_canonical(self, xy: np.ndarray) -> np.ndarray:
         """Input-mask pixel coordinates (..., 2) to canonical pixel coordinates."""
         return (np.asarray(xy, float) - np.asarray(self.origin) + 0.5) * self.scale - 0.5
+
+    def to_canonical_poses(self, poses: Sequence[Pose]) -> np.ndarray:
+        """Poses in input-mask pixels as (n, 3) canonical x, y and degrees (angles keep)."""
+        out = np.zeros((len(poses), 3))
+        if len(poses):
+            out[:, :2] = self.to_canonical(np.array([[p.x, p.y] for p in poses]))
+            out[:, 2] = [p.theta_deg for p in poses]
+        return out
 
 
 def largest_component(mask: np.ndarray) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:

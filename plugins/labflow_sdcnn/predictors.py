@@ -3,6 +3,10 @@
 All share one pipeline: frame each film canonically, propose k poses there, map them back to
 the mask's pixels (the *raw* poses), then repair them with the core check (the returned poses).
 A returned pose is always valid; fewer than k come back, with a note, when fewer fit.
+
+With ``fixed`` contacts (already on the film), the k poses asked for are new ones placed
+around them: proposed with the fixed ones taking room (see :meth:`BasePredictor.propose_around`)
+and repaired with the fixed ones counted as accepted, so each new pose clears them all.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from labflow.errors import UsageError
-from labflow.geometry import ContactRules, Pose
+from labflow.geometry import ContactRules, Pose, check_contact
 
 from .framing import GRID, Framed, film_region, frame_mask
 from .params import MODEL_MM_PER_PX, PaperParams, RandomSearchParams, RefineParams, SdcnnParams
@@ -69,6 +73,44 @@ class BasePredictor:
         """(films, k, 3) poses in canonical pixels and degrees; may hold NaN."""
         raise NotImplementedError
 
+    def propose_around(self, framed: Sequence[Framed], k: int,
+                       fixed: Sequence[np.ndarray]) -> np.ndarray:
+        """(films, k, 3) new poses (canonical) beside each film's ``fixed`` (f, 3) ones.
+
+        The method proposes k + f poses, as if the film were empty, and the f nearest the
+        fixed contacts give way to them, so the new ones fill the room the fixed ones leave.
+        Where the method cannot serve k + f (more than its slots, or weights trained for one
+        k only), it proposes what it can and a random search scored with the fixed contacts
+        in place draws the rest.
+        """
+        out = np.full((len(framed), k, 3), np.nan)
+        have = np.zeros(len(framed), int)
+        by_count: dict[int, list[int]] = {}
+        for i, f in enumerate(fixed):
+            by_count.setdefault(len(f), []).append(i)
+        for count, idx in by_count.items():
+            n = self.proposal_k(k + count)
+            if not n:
+                continue
+            for i, row in zip(idx, self.propose([framed[i] for i in idx], n), strict=True):
+                new = give_way(row, fixed[i])[:k]
+                out[i, : len(new)], have[i] = new, len(new)
+        for i in map(int, np.flatnonzero(have < k)):
+            got = int(have[i])
+            obstacles = np.concatenate([fixed[i], out[i, :got]])
+            out[i, got:] = random_search([framed[i]], k - got, FILL_N, seed=0, loss=self._loss(),
+                                         start=i, fixed=[obstacles])[0][0]
+        return out
+
+    def proposal_k(self, total: int) -> int:
+        """How many poses :meth:`propose` can give when ``total`` are wanted (0: none)."""
+        return total if self.max_k is None else min(total, self.max_k)
+
+    def _loss(self):
+        from .loss import PoseLoss
+
+        return PoseLoss(yaw_range=(self.rules.yaw_min_deg, self.rules.yaw_max_deg))
+
     # -- the shared pipeline ----------------------------------------------------------------
 
     def check_k(self, k: int) -> None:
@@ -76,8 +118,20 @@ class BasePredictor:
             top = f"1..{self.max_k}" if self.max_k else ">= 1"
             raise UsageError(f"k = {k} is out of range for predictor '{self.name}' ({top})")
 
-    def predict_detailed(self, masks: Sequence[np.ndarray], k: int) -> list[FilmPrediction]:
-        self.check_k(k)
+    def predict_detailed(
+        self, masks: Sequence[np.ndarray], k: int,
+        fixed: Sequence[Sequence[Pose]] | None = None,
+    ) -> list[FilmPrediction]:
+        """Up to k valid poses per mask, in its pixels, with what was proposed and notes.
+
+        ``fixed``: per mask, contacts already on the film (its pixels). Then the k poses are
+        new ones that clear the fixed ones and each other; fixed ones are never returned.
+        """
+        if fixed is None:
+            self.check_k(k)
+        elif k < 1:  # beside fixed contacts any k is served (the search draws what slots miss)
+            raise UsageError(f"k = {k} is out of range for predictor '{self.name}' (>= 1)")
+        held = fixed_poses(fixed, len(masks))
         regions, framed = [], []
         for mask in masks:
             m = np.asarray(mask)
@@ -85,28 +139,45 @@ class BasePredictor:
                 raise UsageError(f"a film mask must be 2-D, got shape {m.shape}")
             regions.append(film_region(m))  # the core check's region, built once per film
             framed.append(frame_mask(m, self.mm_per_px, self.rules, regions[-1]))
-        present = [f for f in framed if f is not None]
-        proposals = iter(self.propose(present, k) if present else [])
+        present = [(f, obstacles) for f, obstacles in zip(framed, held, strict=True)
+                   if f is not None]
+        films = [f for f, _ in present]
+        canon: np.ndarray = np.zeros((0, k, 3))
+        if present and fixed is None:
+            canon = self.propose(films, k)
+        elif present:
+            canon = self.propose_around(films, k, [f.to_canonical_poses(obstacles)
+                                                   for f, obstacles in present])
+        proposals = iter(canon)
         out = []
-        for f, region in zip(framed, regions, strict=True):
+        for f, region, obstacles in zip(framed, regions, held, strict=True):
             if f is None:
                 out.append(FilmPrediction([], [], ["mask holds no film: no poses"]))
                 continue
-            out.append(self._finish(f, region, next(proposals), k))
+            out.append(self._finish(f, region, next(proposals), k, obstacles))
         return out
 
-    def predict(self, masks: Sequence[np.ndarray], k: int) -> list[list[Pose]]:
+    def predict(
+        self, masks: Sequence[np.ndarray], k: int,
+        fixed: Sequence[Sequence[Pose]] | None = None,
+    ) -> list[list[Pose]]:
         """Valid poses per mask, in its pixels; notes become :class:`PoseWarning` warnings."""
-        results = self.predict_detailed(masks, k)
+        results = self.predict_detailed(masks, k, fixed)
         for i, r in enumerate(results):
             for note in r.notes:
                 warnings.warn(f"film {i}: {note}", PoseWarning, stacklevel=2)
         return [r.poses for r in results]
 
-    def _finish(self, f: Framed, region, canon: np.ndarray, k: int) -> FilmPrediction:
+    def _finish(self, f: Framed, region, canon: np.ndarray, k: int,
+                fixed: Sequence[Pose] = ()) -> FilmPrediction:
         notes = []
         if f.components > 1:
             notes.append(f"mask holds {f.components} separate regions: framed on the largest")
+        for j, pose in enumerate(fixed):
+            verdict = check_contact(pose, region, rules=self.px_rules)
+            if not verdict:
+                notes.append(f"fixed contact {j} fails on this film ({verdict.reason}): "
+                             "new contacts still keep clear of it")
         finite = np.isfinite(canon).all(1)
         xy = f.to_input(np.nan_to_num(canon[:, :2]))
         raw = [
@@ -115,12 +186,55 @@ class BasePredictor:
         ]
         if not finite.all():
             notes.append(f"{int((~finite).sum())} proposed pose(s) were not finite: replaced")
-        poses = repair(raw, region, self.px_rules)
+        poses = repair(raw, region, self.px_rules, fixed=fixed)
         if len(poses) < k:
             area = f.area_px * self.mm_per_px**2
-            notes.append(f"only {len(poses)} of {k} contacts fit on this film "
+            beside = f" beside {len(fixed)} fixed" if fixed else ""
+            notes.append(f"only {len(poses)} of {k} contacts fit on this film{beside} "
                          f"({area:.1f} mm^2, probe {self.rules.contact_length:g} mm)")
         return FilmPrediction(raw, poses, notes)
+
+
+FILL_N = 100  # random pose sets drawn for the poses a method's slots cannot serve
+
+
+def fixed_poses(fixed: Sequence[Sequence[Pose]] | None, films: int) -> list[list[Pose]]:
+    """``fixed`` checked: one finite sequence of poses per film (none when ``fixed`` is None)."""
+    if fixed is None:
+        return [[] for _ in range(films)]
+    if len(fixed) != films:
+        raise UsageError(f"fixed contacts are given for {len(fixed)} film(s), not the "
+                         f"{films} mask(s)")
+    out = []
+    for i, poses in enumerate(fixed):
+        film = []
+        for j, p in enumerate(poses):
+            pose = p if isinstance(p, Pose) else None
+            if pose is None or not pose.is_finite():
+                raise UsageError(f"film {i}: fixed contact {j} is not a finite pose: {p!r}")
+            film.append(pose)
+        out.append(film)
+    return out
+
+
+def give_way(proposed: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """``proposed`` (m, 3) less, for each fixed pose (f, 3), the proposal nearest it.
+
+    Non-finite proposals give way first (they would only be replaced); the rest by midpoint
+    distance, the closest pair first. The others keep their order.
+    """
+    keep = np.ones(len(proposed), bool)
+    bad = np.flatnonzero(~np.isfinite(proposed).all(1))[: len(fixed)]
+    keep[bad] = False
+    left = len(fixed) - len(bad)
+    if left > 0 and keep.any():
+        d = np.linalg.norm(proposed[:, None, :2] - fixed[None, :, :2], axis=-1)
+        d[~keep] = np.inf
+        for _ in range(min(left, int(keep.sum()))):
+            r, c = np.unravel_index(int(np.argmin(d)), d.shape)
+            keep[r] = False
+            d[r, :], d[:, c] = np.inf, np.inf
+    return proposed[keep]
 
 
 def film_tensors(framed: Sequence[Framed]):
@@ -168,6 +282,11 @@ class SdcnnPredictor(BasePredictor):
             raise UsageError(f"predictor '{self.name}' was trained for k = {self.trained_k} "
                              f"only, not k = {k}; the default sdcnn serves k = 1..{MAX_K}")
         super().check_k(k)
+
+    def proposal_k(self, total: int) -> int:
+        # Weights trained at one k propose that many, whatever the total: the fixed contacts'
+        # nearest give way, and the search draws any still missing.
+        return int(self.trained_k) if self.trained_k is not None else super().proposal_k(total)
 
     def propose(self, framed: Sequence[Framed], k: int) -> np.ndarray:
         import torch
@@ -266,12 +385,14 @@ def score_sets(loss, sets, prior, probe: float, sep: float, chunk: int = 256):
 
 def random_search(
     framed: Sequence[Framed], k: int, n: int, seed: int = 0, loss=None, chunk: int = 256,
-    start: int = 0,
+    start: int = 0, fixed: Sequence[np.ndarray] | None = None,
 ):
     """Best of ``n`` random pose sets per film by the loss: (films, k, 3) poses and losses.
 
     The sets are :func:`candidate_sets` (films numbered from ``start``); the paper's
-    stochastic label generator scores them so.
+    stochastic label generator scores them so. With ``fixed`` (per film, (f, 3) canonical
+    poses already on it), each set is scored together with the fixed poses, so the k drawn
+    ones fill the room those leave and keep clear of them.
     """
     import torch
 
@@ -283,7 +404,11 @@ def random_search(
     best_loss = np.zeros(len(framed))
     for i in range(len(framed)):
         sets = candidate_sets(prior[i], k, n, seed, start + i, loss.yaw_range)
-        scores = score_sets(loss, sets, prior[i], probe[i], sep[i], chunk)
+        scored = sets
+        if fixed is not None and len(fixed[i]):
+            held = torch.as_tensor(fixed[i], dtype=sets.dtype)
+            scored = torch.cat([sets, held.expand(n, -1, -1)], 1)
+        scores = score_sets(loss, scored, prior[i], probe[i], sep[i], chunk)
         j = int(torch.argmin(scores))
         best[i], best_loss[i] = sets[j].double().numpy(), float(scores[j])
     return best, best_loss
@@ -301,30 +426,52 @@ class RandomSearchPredictor(BasePredictor):
         self.n, self.seed = n, seed
 
     def propose(self, framed: Sequence[Framed], k: int) -> np.ndarray:
-        from .loss import PoseLoss
+        return random_search(framed, k, self.n, self.seed, self._loss())[0]
 
-        loss = PoseLoss(yaw_range=(self.rules.yaw_min_deg, self.rules.yaw_max_deg))
-        return random_search(framed, k, self.n, self.seed, loss)[0]
+    def propose_around(self, framed: Sequence[Framed], k: int,
+                       fixed: Sequence[np.ndarray]) -> np.ndarray:
+        # The search itself takes obstacles: score each set with the fixed poses in place.
+        return random_search(framed, k, self.n, self.seed, self._loss(), fixed=fixed)[0]
 
 
 # --- refine ---------------------------------------------------------------------------------
 
 
 def refine_poses(framed: Sequence[Framed], start: np.ndarray, steps: int, lr: float,
-                 yaw_range: tuple[float, float]) -> np.ndarray:
-    """A few Adam steps on the loss from ``start`` (canonical), yaw kept in range."""
+                 yaw_range: tuple[float, float],
+                 fixed: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """A few Adam steps on the loss from ``start`` (canonical), yaw kept in range.
+
+    With ``fixed`` (per film, (f, 3) canonical poses already on it) the loss sees them beside
+    the moving poses, pinned: the moving ones are pushed off them and into the room left.
+    """
     import torch
 
-    from .loss import PoseLoss
+    from .loss import PoseLoss, slot_mask
 
     loss = PoseLoss(yaw_range=yaw_range)
     _, _, prior, probe, sep = film_tensors(framed)
     start = np.where(np.isfinite(start), start, np.array([GRID / 2, GRID / 2, yaw_range[0]]))
     poses = torch.tensor(start, dtype=torch.float32, requires_grad=True)
     opt = torch.optim.Adam([poses], lr=lr)
+
+    held = slots = None
+    if fixed is not None and any(len(f) for f in fixed):
+        # Films hold different numbers of fixed poses: pad them, and leave the pads out.
+        most, k = max(len(f) for f in fixed), start.shape[1]
+        held = torch.zeros(len(framed), most, 3)
+        for i, f in enumerate(fixed):
+            held[i, : len(f)] = torch.as_tensor(f, dtype=torch.float32)
+        slots = slot_mask(torch.tensor([k + len(f) for f in fixed]), k + most)
+
+    def total(p: torch.Tensor) -> torch.Tensor:
+        if held is None:
+            return loss(p, prior, probe, sep).total
+        return loss(torch.cat([p, held], 1), prior, probe, sep, slots).total
+
     for _ in range(steps):
         opt.zero_grad()
-        loss(poses, prior, probe, sep).total.sum().backward()
+        total(poses).sum().backward()
         opt.step()
         with torch.no_grad():
             poses[..., 2].clamp_(*yaw_range)
@@ -346,6 +493,14 @@ class RefinePredictor(SdcnnPredictor):
         start = super().propose(framed, k)
         yaw = (self.rules.yaw_min_deg, self.rules.yaw_max_deg)
         return refine_poses(framed, start, self.steps, self.lr, yaw)
+
+    def propose_around(self, framed: Sequence[Framed], k: int,
+                       fixed: Sequence[np.ndarray]) -> np.ndarray:
+        # The k + f layout the network proposes is refined as usual before the f nearest the
+        # fixed contacts give way; the new poses are then refined again with the fixed pinned.
+        start = super().propose_around(framed, k, fixed)
+        yaw = (self.rules.yaw_min_deg, self.rules.yaw_max_deg)
+        return refine_poses(framed, start, self.steps, self.lr, yaw, fixed=fixed)
 
 
 PREDICTORS = {

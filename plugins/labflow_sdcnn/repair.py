@@ -67,16 +67,20 @@ def repair(
     region: MaskRegion,
     rules: ContactRules,
     target: Pose | None = None,
+    fixed: Sequence[Pose] = (),
 ) -> list[Pose]:
     """Contacts that all pass the core check, in order; each invalid one is moved to the
     nearest passing pose (tip displacement), or dropped when none passes.
+
+    ``fixed`` are contacts already on the film: treated as accepted before the first pose, so
+    every returned pose clears them; they are never returned themselves.
 
     ``rules`` are in the region's units (pixels). A non-finite pose is moved from ``target``
     (if given) instead, else the deepest candidates are tried. When nothing near passes, a
     finer grid is searched deepest first: on a film with barely room for a contact, the few
     poses that fit lie between the coarse grid's. The result may hold fewer poses than given.
     """
-    accepted: list[Pose] = []
+    accepted: list[Pose] = list(fixed)
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
     # The fine search ranks by depth alone, so with the same accepted contacts it would find
@@ -108,4 +112,4 @@ def repair(
                 fine_failed_at = len(accepted)
         if moved is not None:
             accepted.append(moved)
-    return accepted
+    return accepted[len(fixed):]

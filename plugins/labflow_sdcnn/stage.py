@@ -71,50 +71,29 @@ class PredictPosesStage:
         :class:`~labflow.protocols.Unplaced` naming why: the film has no crop, no room on
         the film (the predictor fitted fewer), or the pose failed on the film's region.
         """
-        from labflow.geometry import ContactRules, check_contacts
+        from labflow.placing import NO_CROP, place_on_films
         from labflow.protocols import Unplaced
 
         out: dict[str, list[Any]] = {}
         unplaced: list[Unplaced] = []
-
-        def shortfall(film_id: str, start: int, count: int, reason: str) -> None:
-            if count > 0:
-                unplaced.append(Unplaced(film_id, tuple(range(start, start + count)), reason,
-                                         batch))
-
         groups: dict[float, list[Any]] = {}
         for film in films:
             if film.crop is None or film.crop_frame is None:
                 if log:
                     log.warning("film %s has no crop: no poses predicted", film.id)
                 out[film.id] = []
-                shortfall(film.id, 0, self.k, "film has no crop")
+                unplaced.append(Unplaced(film.id, tuple(range(self.k)), NO_CROP, batch))
                 continue
             groups.setdefault(float(film.crop_frame.mm_per_px), []).append(film)
         for scale, group in groups.items():
-            predictor = self._predictor(scale)
-            crops = [f.crop for f in group]
-            # Any PosePredictor will do; labflow's own also explain what they could not fit.
-            if hasattr(predictor, "predict_detailed"):
-                results = [(r.poses, r.notes) for r in predictor.predict_detailed(crops, self.k)]
-            else:
-                results = [(poses, []) for poses in predictor.predict(crops, self.k)]
-            rules: ContactRules = getattr(predictor, "rules", None) or ContactRules()
-            for film, (crop_poses, result_notes) in zip(group, results, strict=True):
-                poses = [film.crop_frame.pose_to_mm(p) for p in crop_poses]
-                # The crop is a resampled picture of the film: judge again on its own region.
-                verdicts = check_contacts(poses, film.region, rules)
-                kept = [p for p, v in zip(poses, verdicts, strict=True) if v]
-                notes = list(result_notes)
-                if len(kept) < len(poses):
-                    notes.append(f"{len(poses) - len(kept)} pose(s) failed on the film's region")
-                for note in notes:
+            # Any PosePredictor will do (labflow.placing maps, judges and counts).
+            for film, placed in zip(group, place_on_films(self._predictor(scale), group, self.k),
+                                    strict=True):
+                for note in placed.notes:
                     if log:
                         log.warning("film %s: %s", film.id, note)
-                out[film.id] = kept
-                shortfall(film.id, len(kept), len(poses) - len(kept),
-                          "failed on the film's region")
-                shortfall(film.id, len(poses), self.k - len(poses), "no room on film")
+                out[film.id] = placed.poses
+                unplaced += placed.unplaced_items(film.id, batch=batch)
         return out, unplaced
 
     async def run(

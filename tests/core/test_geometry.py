@@ -79,6 +79,20 @@ def test_check_contacts_keeps_the_earlier_of_two_clashing_poses():
     assert [v.ok for v in verdicts] == [True, False, True]
 
 
+def test_fixed_contacts_are_obstacles_the_check_names():
+    fixed = [Pose(5, 5, 0)]
+    # Too close to the fixed contact: invalid, and the reason says it was the fixed one.
+    near = check_contact(Pose(5, 5.3, 0), SQUARE, rules=RULES, fixed=fixed)
+    assert not near.ok and "fixed contact 0" in near.reason
+    # check_contacts judges every pose against the fixed ones too, and gives them no verdict.
+    verdicts = check_contacts([Pose(5, 5.2, 0), Pose(5, 7, 0), Pose(5, 7.3, 0)], SQUARE,
+                              RULES, fixed=fixed)
+    assert [v.ok for v in verdicts] == [False, True, False]
+    assert "fixed contact" in verdicts[0].reason and "fixed" not in verdicts[2].reason
+    # Without fixed contacts the same poses pass as before.
+    assert check_contacts([Pose(5, 5.2, 0)], SQUARE, RULES)[0].ok
+
+
 def test_segment_distance_cases():
     a, b = np.array([0.0, 0.0]), np.array([1.0, 0.0])
     assert segment_distance(a, b, np.array([0.0, 1.0]), np.array([1.0, 1.0])) == pytest.approx(1)

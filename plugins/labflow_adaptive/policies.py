@@ -77,7 +77,7 @@ def counted(measurements: Sequence[Measurement], field: str) -> np.ndarray:
 
 class DisagreementParams(PolicyParams):
     rel_spread: float = Field(
-        0.1, gt=0, description="the film's contacts disagree when (max - min) / median is above")
+        0.3, gt=0, description="the film's contacts disagree when (max - min) / median is above")
     noise_field: str | None = Field(
         None, description="a field holding each contact's 1-sigma noise in value_field's units; "
         "then they disagree only beyond `sigmas` times the noise of a difference too")

@@ -1,7 +1,9 @@
 """`rerun` sink: films, contacts, path, probe, curves, maps and trends, logged as the run happens.
 
 Everything is drawn in the robot frame (mm). A contact is drawn as its segment, coloured by
-state: planned (grey), measured (green), flagged (orange), skipped or failed (red). Curves are
+state: planned (grey), measured (green), flagged (orange), skipped or failed (red); an extra
+contact that a contact policy added is violet, pale until it is measured (flagged, skipped or
+failed, it takes that state's colour), and the path is redrawn from there. Curves are
 every declared array plotted against one of them (``x_array``), on a timeline of that array's
 values (e.g. ``voltage (mV)``), plus any ``differences`` (e.g. photocurrent = lit - dark). Each
 measurement also logs its ``value_field`` and, when ``trend_key`` names film metadata, a point
@@ -32,7 +34,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,6 +53,9 @@ COLOURS = {
     "flagged": (240, 150, 30, 255),
     "skipped": (220, 50, 50, 255),
     "failed": (220, 50, 50, 255),
+    # A contact policy's extra contacts (adaptive): pale when planned, full once measured.
+    "extra": (200, 160, 255, 255),
+    "extra_measured": (140, 60, 220, 255),
 }
 X_SCALE = 1000  # timeline sequences are integers: an x array in V becomes mV steps
 PIN = 0  # where non-curve data sits on the curve timeline (latest-at shows it from there on)
@@ -228,9 +233,11 @@ class RerunSink:
         start: Any = None,
         contact_mm: float | None = None,
         stage: str | None = None,
+        extras: Sequence[Sequence[Any]] = (),
         **_: Any,
     ) -> None:
-        """The measure stage's plan puts its slide on the stage.
+        """The measure stage's plan puts its slide on the stage (``extras``: the (film,
+        index) of its targets that a contact policy added, on a resumed run).
 
         A planner's plan comes earlier: in a campaign, while the slide before is still being
         measured. It is drawn only if its slide is already on, or if nothing measures (a
@@ -242,17 +249,30 @@ class RerunSink:
         elif self.measuring and batch != self.current:
             return
         self._bring_on(batch)
-        self._draw_plan(batch, targets, start)
+        self._draw_plan(batch, targets, start, {tuple(key) for key in extras})
 
-    def _draw_plan(self, batch: str, targets: list, start: Any) -> None:
-        rr = self.rr
+    def _draw_plan(self, batch: str, targets: list, start: Any,
+                   extras: Collection[tuple[str, int]] = ()) -> None:
         for t in targets:
-            self._contact(batch, t.film, t.index, t.pose, "planned")
-        path = [[t.pose.x, t.pose.y] for t in targets]
+            extra = (t.film, t.index) in extras
+            self._contact(batch, t.film, t.index, t.pose, "extra" if extra else "planned")
+        self._path(batch, start, targets)
+
+    def _on_extra_targets(self, batch: str, targets: list, here: Any = None,
+                          path: list | None = None, **_: Any) -> None:
+        """A contact policy's extra contacts, and the rest of the path re-planned with them."""
+        self._bring_on(batch)
+        for t in targets:
+            self._contact(batch, t.film, t.index, t.pose, "extra")
+        if path is not None:
+            self._path(batch, here, path)
+
+    def _path(self, batch: str, start: Any, targets: list) -> None:
+        line = [[t.pose.x, t.pose.y] for t in targets]
         if start is not None:
-            path.insert(0, [start.x, start.y])
+            line.insert(0, [start.x, start.y])
         self._draw(
-            batch, "path", rr.LineStrips2D([path], radii=0.03, colors=[(80, 140, 255, 200)])
+            batch, "path", self.rr.LineStrips2D([line], radii=0.03, colors=[(80, 140, 255, 200)])
         )
 
     def _on_measurement(self, batch: str, measurement: Measurement, **_: Any) -> None:
@@ -260,7 +280,8 @@ class RerunSink:
         self.rec.set_time("measurement", sequence=self.count)
         self._bring_on(batch)
         self.count += 1
-        self._contact(batch, m.film, m.pose_index, m.pose, m.status)
+        extra = getattr(m, "adaptive", False) and m.status == "measured"
+        self._contact(batch, m.film, m.pose_index, m.pose, "extra_measured" if extra else m.status)
         self._draw(batch, "probe", rr.Points2D([[m.pose.x, m.pose.y]], radii=0.3))
         self._curves(batch, m)
         value = m.fields.get(self.value_field) if self.value_field else None

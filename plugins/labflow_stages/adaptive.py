@@ -82,7 +82,10 @@ class Adaptive:
             options = {**self.p.predictor_options, "mm_per_px": scale}
             self._predictors[scale] = _make(self.ctx.registry, "pose_predictor",
                                             self.p.predictor, options, "adaptive predictor")
-        return list(place_extra(self._predictors[scale], film, n, list(fixed), self.rules))
+        placement = place_extra(self._predictors[scale], film, n, list(fixed), self.rules)
+        for note in placement.notes:
+            log.info("film %s, extra contacts: %s", film.id, note)
+        return list(placement.poses)
 
 
 class SlideAdaptive:

@@ -111,6 +111,15 @@ class MeasureStage:
         done = ctx.done(plan.batch)
         ctx.add_total(len(targets) - len(done))
         rules = ctx.effector.rules if isinstance(ctx.effector, HasContactRules) else None
+        # Judged for every target, done or not and in order, so a resumed run accepts the same
+        # poses; judged before anything moves, so preparing touches only poses that may be.
+        accepted: dict[str, list[Pose]] = {}
+        refusals = {(t.film, t.index): plan.refusal or _refusal(
+                        t, films.get((plan.batch, t.film)), accepted, rules)
+                    for t in targets}
+        slide = None
+        if adaptive is not None and not plan.refusal:
+            slide = adaptive.slide(plan, targets, done, films, refusals)
         await ctx.publish(
             "plan",
             batch=plan.batch,
@@ -118,22 +127,14 @@ class MeasureStage:
             start=plan.start,
             contact_mm=rules.contact_length if rules else None,
             stage="measure",
+            extras=sorted(slide.extras) if slide else [],
         )
-        # Judged for every target, done or not and in order, so a resumed run accepts the same
-        # poses; judged before anything moves, so preparing touches only poses that may be.
-        accepted: dict[str, list[Pose]] = {}
-        refusals = {(t.film, t.index): plan.refusal or _refusal(
-                        t, films.get((plan.batch, t.film)), accepted, rules)
-                    for t in targets}
         todo = [t.pose for t in targets
                 if not refusals[t.film, t.index] and (t.film, t.index) not in done]
         prepare = getattr(ctx.effector, "prepare_plan", None)
         if prepare is not None and todo:
             await ctx.checkpoint()
             await prepare(todo)  # e.g. a touch-off height map of this slide
-        slide = None
-        if adaptive is not None and not plan.refusal:
-            slide = adaptive.slide(plan, targets, done, films, refusals)
         queue = [t for t in targets if (t.film, t.index) not in done]
         if slide is not None and done:  # a resumed run: films left undecided, extras pending
             queue = slide.resume(queue)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sqlite3
 
+import numpy as np
 import pytest
 
 from labflow import hookimpl
@@ -132,3 +133,42 @@ def test_a_bad_policy_name_is_one_clear_line(run_recipe, small_demo):
     assert "unknown contact policy 'dissagreement'" in message
     assert "did you mean 'disagreement'" in message
     assert "\n" not in message.strip() and "Error" not in message
+
+
+def test_on_the_simulated_lab_only_disagreeing_films_get_extras_inside_and_clear(
+        tmp_path, small_slide_recipe, run_recipe):
+    """The photoconductivity recipe on an 8-film slide, with the disagreement policy: the
+    extras are placed by the SDCNN beside the film's contacts and re-planned by the planner."""
+    from labflow.geometry import DEFAULT_RULES, check_contact
+
+    text = small_slide_recipe("photoconductivity.yaml", tmp_path, {
+        "time_scale: 1000": "time_scale: 1000000",
+        "{stage: measure}": "{stage: measure, params: {adaptive: "
+                            "{policy: disagreement, max_extra: 2, options: {rel_spread: 0.3}}}}",
+    }).read_text()
+    outcome, _ = run_recipe(text)
+    s = outcome.summary
+    assert outcome.state is State.FINISHED, s.get("error")
+    assert s["measurements"] + s["skipped"] + s["unplaced"] + s["pending"] == s["planned"]
+    assert s["planned"] == 3 * 8 + s["extra_contacts"]
+    store = Store(tmp_path / "run")
+    by_film: dict[str, list] = {}
+    for m in store.measurement_objects():
+        by_film.setdefault(m.film, []).append(m)
+    regions = {f.id: f.region for _, f in store.film_objects()}
+    store.close()
+    assert len(regions) == 8 and s["extra_contacts"] > 0
+    got_extras = set()
+    for film, ms in by_film.items():
+        first = [m for m in ms if not m.adaptive]
+        extras = [m for m in ms if m.adaptive]
+        g = np.array([m.fields["g_ph_S"] for m in first if m.status == "measured"])
+        disagrees = len(g) < 2 or (g.max() - g.min()) / np.median(g) > 0.3
+        assert bool(extras) == disagrees, (film, g)
+        assert len(extras) <= 2 and all(m.pose_index >= 3 for m in extras)
+        for i, m in enumerate(extras):  # on the film, clear of every other contact there
+            others = [o.pose for o in ms if o is not m]
+            assert check_contact(m.pose, regions[film], others, DEFAULT_RULES), (film, i)
+        if extras:
+            got_extras.add(film)
+    assert 0 < len(got_extras) < len(by_film)

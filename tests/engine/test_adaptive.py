@@ -40,6 +40,30 @@ class AboveBelow:
         return [Pose(cx, cy + 4, 0.0), Pose(cx + 100, cy, 0.0), Pose(cx, cy - 4, 0.0)]
 
 
+class Poses:
+    """A tiny analyser: which contacts each film's analysis, and the slide's, were given."""
+
+    def analyse_film(self, film, measurements):
+        return {"poses": sorted(m.pose_index for m in measurements)}
+
+    def analyse(self, films, measurements):
+        return {"contacts": len(measurements)}
+
+
+class Events:
+    seen: list = []
+
+    def __init__(self, run, **_):
+        pass
+
+    def handle(self, event):
+        if event.kind in ("film_analysis", "slide_analysis"):
+            Events.seen.append(event)
+
+    def close(self):
+        pass
+
+
 class PolicyPlugin:
     """Registers the policy; keeps every stored measurement, and stops the run (as a second
     Ctrl-C would) once contact ``stop_at`` (film, index) is stored."""
@@ -62,6 +86,14 @@ class PolicyPlugin:
             self.made.append(policy)
             return policy
         return {"above-below": factory}
+
+    @hookimpl
+    def labflow_register_analysers(self):
+        return {"poses": Poses}
+
+    @hookimpl
+    def labflow_register_sinks(self):
+        return {"events": Events}
 
 
 def rows(run_dir, sql):
@@ -99,6 +131,20 @@ def test_a_policy_from_a_plugin_adds_contacts_on_the_films_it_asks_for(
             film = next(f for f in engine.graph.layout if f.id == m.film)
             assert abs(m.pose.x - (10 + 10 * (film.col or 0))) < 1e-9
             assert abs(abs(m.pose.y - (10 + 10 * (film.row or 0))) - 4) < 1e-9
+
+
+def test_a_film_with_extras_is_analysed_once_with_them_and_the_slide_after(
+        run_recipe, small_demo):
+    Events.seen.clear()
+    text = small_demo(stages=STAGES % ADAPTIVE, sinks="{plugin: events}")
+    outcome, _ = run_recipe(text + "analysis:\n  - {plugin: poses}\n", extra=[PolicyPlugin()])
+    assert outcome.state is State.FINISHED, outcome.summary.get("error")
+    films = {e.data["film"]: e.data["poses"] for e in Events.seen if e.kind == "film_analysis"}
+    assert len([e for e in Events.seen if e.kind == "film_analysis"]) == len(films) == 6
+    assert films["A1"] == films["B2"] == [0, 1, 2, 3]
+    assert films["A2"] == [0, 1]
+    (slide,) = [e for e in Events.seen if e.kind == "slide_analysis"]
+    assert slide.data["contacts"] == 16 and Events.seen[-1] is slide
 
 
 def test_extra_contacts_kept_before_a_stop_are_measured_once_on_resume(
@@ -172,3 +218,12 @@ def test_on_the_simulated_lab_only_disagreeing_films_get_extras_inside_and_clear
         if extras:
             got_extras.add(film)
     assert 0 < len(got_extras) < len(by_film)
+
+
+def test_a_bad_policy_option_fails_the_run_in_one_line_before_any_contact(run_recipe, small_demo):
+    text = small_demo(stages=STAGES % "{policy: disagreement, options: {rel_sprad: 0.2}}")
+    outcome, _ = run_recipe(text)
+    assert outcome.state is State.FAILED and outcome.summary["measurements"] == 0
+    assert outcome.error.endswith("adaptive policy 'disagreement': rel_sprad: "
+                                  "Extra inputs are not permitted"), outcome.error
+    assert "\n" not in outcome.error

@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from labflow.checks import PluginRef
 from labflow.errors import UsageError
 from labflow.geometry import DEFAULT_RULES, ContactRules, Pose, check_contact
-from labflow.plugins import UnknownPluginError, instantiate
+from labflow.plugins import UnknownPluginError, instantiate, params_model
 from labflow.protocols import (
     ContactPolicy,
     Film,
@@ -64,6 +64,8 @@ class Adaptive:
         effector_rules = (ctx.effector.rules if isinstance(ctx.effector, HasContactRules)
                           else None)
         self.rules: ContactRules = effector_rules or DEFAULT_RULES
+        _check(ctx.registry, "pose_predictor", params.predictor, params.predictor_options,
+               "adaptive predictor")
         self._predictors: dict[float, Any] = {}
 
     def slide(self, plan: Plan, targets: Sequence[Target], done: set[tuple[str, int]],
@@ -191,15 +193,29 @@ class SlideAdaptive:
         return kept
 
 
+def _check(registry: Any, kind: str, name: str, params: dict[str, Any], what: str) -> None:
+    """Refuse params that the plugin's ``Params`` refuses, before the first contact."""
+    try:
+        model = params_model(registry.get(kind, name))
+        if model is not None:
+            model.model_validate(dict(params))
+    except (UnknownPluginError, ValidationError) as exc:
+        raise _one_line(exc, name, what) from None
+
+
 def _make(registry: Any, kind: str, name: str, params: dict[str, Any], what: str) -> Any:
     """A plugin instance from its factory, any problem as one line naming it."""
     try:
         return instantiate(registry.get(kind, name), dict(params))
-    except UnknownPluginError as exc:
-        raise UsageError(f"{what}: {exc}") from None
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "options"
-        raise UsageError(f"{what} '{name}': {where}: {first['msg']}") from None
+    except (UnknownPluginError, ValidationError) as exc:
+        raise _one_line(exc, name, what) from None
     except TypeError as exc:
         raise UsageError(f"{what} '{name}': {exc}") from None
+
+
+def _one_line(exc: Exception, name: str, what: str) -> UsageError:
+    if isinstance(exc, ValidationError):
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"]) or "options"
+        return UsageError(f"{what} '{name}': {where}: {first['msg']}")
+    return UsageError(f"{what}: {exc}")

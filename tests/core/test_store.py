@@ -118,7 +118,7 @@ def test_a_reopened_store_resumes_where_it_stopped(tmp_path, open_store):
     # Four asked for: one measured, one skipped before touchdown, two not reached yet.
     assert store.counts() == {"planned": 4, "measurements": 1, "valid": 1, "films": 0,
                               "skipped": 1, "unplaced": 0, "pending": 2,
-                              "flagged_contacts": 0, "failed": 0}
+                              "flagged_contacts": 0, "failed": 0, "extra_contacts": 0}
     store.close()
 
 

@@ -220,10 +220,15 @@ def test_on_the_simulated_lab_only_disagreeing_films_get_extras_inside_and_clear
     assert 0 < len(got_extras) < len(by_film)
 
 
-def test_a_bad_policy_option_fails_the_run_in_one_line_before_any_contact(run_recipe, small_demo):
-    text = small_demo(stages=STAGES % "{policy: disagreement, options: {rel_sprad: 0.2}}")
-    outcome, _ = run_recipe(text)
+@pytest.mark.parametrize("adaptive, message", [
+    ("{policy: disagreement, options: {rel_sprad: 0.2}}",
+     "adaptive policy 'disagreement': rel_sprad: Extra inputs are not permitted"),
+    ("{policy: disagreement, predictor: refine, predictor_options: {step: 2}}",
+     "adaptive predictor 'refine': step: Extra inputs are not permitted"),
+])
+def test_a_bad_option_fails_the_run_in_one_line_before_any_contact(
+        run_recipe, small_demo, adaptive, message):
+    outcome, _ = run_recipe(small_demo(stages=STAGES % adaptive))
     assert outcome.state is State.FAILED and outcome.summary["measurements"] == 0
-    assert outcome.error.endswith("adaptive policy 'disagreement': rel_sprad: "
-                                  "Extra inputs are not permitted"), outcome.error
+    assert outcome.error.endswith(message), outcome.error
     assert "\n" not in outcome.error

@@ -55,6 +55,10 @@ class Recorder:
         return self._note("labflow_register_stages")
 
     @hookimpl
+    def labflow_register_contact_policies(self):
+        return self._note("labflow_register_contact_policies")
+
+    @hookimpl
     def labflow_register_commands(self):
         return self._note("labflow_register_commands")
 

@@ -170,6 +170,7 @@ class SlideAdaptive:
             wanted = []
         poses = self._judged(film, list(wanted or [])[:p.max_extra], fixed)
         added = self.ctx.append_targets(self.batch, film_id, poses)
+        self.refusals.update({(t.film, t.index): "" for t in added})  # judged just above
         self.decided.add(film_id)
         self.extras |= {(t.film, t.index) for t in added}
         self.targets.setdefault(film_id, []).extend(added)

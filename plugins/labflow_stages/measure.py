@@ -162,7 +162,6 @@ class MeasureStage:
                 # gets extra contacts waits for them.
                 added = slide.measured(target, m)
                 if added:
-                    refusals.update({(t.film, t.index): "" for t in added})
                     queue = slide.replan(target.pose, queue + added)
                     await slide.publish(added, target.pose, queue)
             await emit(m)

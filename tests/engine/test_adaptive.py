@@ -220,6 +220,29 @@ def test_on_the_simulated_lab_only_disagreeing_films_get_extras_inside_and_clear
     assert 0 < len(got_extras) < len(by_film)
 
 
+def test_a_film_left_undecided_by_a_kill_is_decided_on_resume_and_its_extras_measured(
+        run_recipe, small_demo, tmp_path):
+    text = small_demo(stages=STAGES % ADAPTIVE)
+    run_dir = tmp_path / "run"
+    plugin = PolicyPlugin(stop_at=("A1", 1))
+    run_recipe(text, extra=[plugin], run_dir=run_dir,
+               setup=lambda e: setattr(plugin, "engine", e))
+    # As if the process died between committing A1's last planned contact and its decision.
+    db = sqlite3.connect(run_dir / "store.sqlite")
+    db.execute("DELETE FROM targets WHERE status = 'extra'")
+    db.execute("DELETE FROM meta WHERE key LIKE 'adaptive/%'")
+    db.commit()
+    db.close()
+    again = PolicyPlugin()
+    resumed, _ = run_recipe(text, extra=[again], run_dir=run_dir, resume=True)
+    r = resumed.summary
+    assert resumed.state is State.FINISHED, r.get("error")
+    assert (r["planned"], r["extra_contacts"], r["measurements"], r["pending"]) == (16, 4, 16, 0)
+    assert ("A1", 2) in again.made[0].seen  # asked again, with what was committed before
+    per_contact = rows(run_dir, "SELECT film, idx, COUNT(*) FROM measurements GROUP BY film, idx")
+    assert len(per_contact) == 16 and all(n == 1 for _, _, n in per_contact)
+
+
 @pytest.mark.parametrize("adaptive, message", [
     ("{policy: disagreement, options: {rel_sprad: 0.2}}",
      "adaptive policy 'disagreement': rel_sprad: Extra inputs are not permitted"),

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from labflow.errors import UsageError
-from labflow.geometry import ContactRules, Pose, check_contact
+from labflow.geometry import ContactRules, Pose
 
 from .framing import GRID, Framed, film_region, frame_mask
 from .params import MODEL_MM_PER_PX, PaperParams, RandomSearchParams, RefineParams, SdcnnParams
@@ -174,10 +174,11 @@ class BasePredictor:
         if f.components > 1:
             notes.append(f"mask holds {f.components} separate regions: framed on the largest")
         for j, pose in enumerate(fixed):
-            verdict = check_contact(pose, region, rules=self.px_rules)
-            if not verdict:
-                notes.append(f"fixed contact {j} fails on this film ({verdict.reason}): "
-                             "new contacts still keep clear of it")
+            # Only a fixed contact off the film is news (a wrong frame?): one a little short of
+            # the edge clearance on the resampled crop is expected now and then.
+            if region.clearance(*pose.endpoints(self.px_rules.contact_length)) < 0:
+                notes.append(f"fixed contact {j} leaves this film: new contacts still keep "
+                             "clear of it")
         finite = np.isfinite(canon).all(1)
         xy = f.to_input(np.nan_to_num(canon[:, :2]))
         raw = [

@@ -93,8 +93,7 @@ def test_a_fixed_pose_off_the_film_is_noted_and_still_kept_clear_of():
     # Half off the film's edge at x = 139.5: it fails on the film, but is physically there.
     off = Pose(141.0, 99.5, 0.0)
     r = SdcnnPredictor().predict_detailed([mask], 3, fixed=[[off]])[0]
-    assert any("fixed contact 0 fails on this film" in n and "leaves the film" in n
-               for n in r.notes)
+    assert any("fixed contact 0 leaves this film" in n for n in r.notes)
     assert r.poses and all_clear(mask, r.poses, [off])
 
 

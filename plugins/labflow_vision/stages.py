@@ -205,23 +205,16 @@ class RectifyStage:
             await emit(out)
 
 
-class SegmentParams(BaseModel):
+class SegmenterChoice(BaseModel):
+    """The segmenter fields every stage that finds films shares, checked at ``labflow check``."""
+
     model_config = ConfigDict(extra="forbid")
     segmenter: Annotated[str, PluginRef("segmenter")] = Field(
         "classical", description="a registered segmenter")
     segmenter_params: dict[str, Any] = Field(default_factory=dict)
-    calibration: str | None = Field(
-        None, description="for camera frames not rectified upstream (or 'simulated-bench')")
-    crop_px: int = Field(200, ge=16, le=4096, description="predictor crop side")
-    crop_mm_per_px: float = Field(0.117, gt=0, description="predictor crop scale")
-    region_mm_per_px: float | None = Field(
-        None, gt=0, description="finer film regions for the contact check (default: the crop)")
-    assign: bool = Field(True, description="name films by the recipe's layout")
-    keep_unassigned: bool = Field(
-        False, description="also emit films that match no layout position (no metadata)")
 
     @model_validator(mode="after")
-    def _segmenter_exists(self) -> SegmentParams:
+    def _segmenter_exists(self) -> SegmenterChoice:
         """So that ``labflow check`` catches a misspelt segmenter or segmenter parameter."""
         from labflow.errors import UsageError
         from labflow_vision.pipeline import make_segmenter
@@ -231,6 +224,18 @@ class SegmentParams(BaseModel):
         except UsageError as exc:
             raise ValueError(str(exc)) from None
         return self
+
+
+class SegmentParams(SegmenterChoice):
+    calibration: str | None = Field(
+        None, description="for camera frames not rectified upstream (or 'simulated-bench')")
+    crop_px: int = Field(200, ge=16, le=4096, description="predictor crop side")
+    crop_mm_per_px: float = Field(0.117, gt=0, description="predictor crop scale")
+    region_mm_per_px: float | None = Field(
+        None, gt=0, description="finer film regions for the contact check (default: the crop)")
+    assign: bool = Field(True, description="name films by the recipe's layout")
+    keep_unassigned: bool = Field(
+        False, description="also emit films that match no layout position (no metadata)")
 
 
 class SegmentStage:
@@ -291,14 +296,10 @@ class SegmentStage:
             await emit(FilmSet(result.films, image=image, batch=batch))
 
 
-class RegisterParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RegisterParams(SegmenterChoice):
     calibration: str = Field(description="the bed camera's calibration file (or "
                              "'simulated-bench'); the station's serves when it is the same")
     mm_per_px: float = Field(0.05, gt=0, le=10, description="rectified pixel size")
-    segmenter: Annotated[str, PluginRef("segmenter")] = Field(
-        "classical", description="a registered segmenter")
-    segmenter_params: dict[str, Any] = Field(default_factory=dict)
     min_films: int = Field(3, ge=2, description="films that must match to trust a fit")
     max_shift_mm: float = Field(2.0, gt=0, description="larger shifts are refused")
     max_rotation_deg: float = Field(3.0, gt=0, le=45, description="larger rotations are refused")

@@ -63,6 +63,15 @@ def test_an_unknown_segmenter_of_the_segment_stage_is_caught(tmp_path, capsys):
     assert "unknown segmenter 'clasical' (did you mean 'classical'?)" in err
 
 
+def test_a_bad_segmenter_parameter_of_the_register_stage_is_caught(tmp_path, capsys):
+    # register segments the bed camera's look with its own segmenter: checked like segment's.
+    text = edited("bed_camera}, params: {calibration: auto}}",
+                  "bed_camera}, params: {calibration: auto, segmenter_params: {nope: 1}}}")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'nope: 1')}:" in err
+    assert "segmenter 'classical': nope" in err
+
+
 def test_an_unknown_film_source_of_the_hand_poses_stage_is_caught(tmp_path, capsys):
     # hand-poses reads sim-truth, which is no segmenter; its old key 'segmenter' still works.
     text = (ROOT / "recipes" / "probe-smoke.yaml").read_text()

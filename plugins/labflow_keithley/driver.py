@@ -259,6 +259,31 @@ class Keithley2400:
                 self._write(line)
         return scpi.parse_readings(text, expected=points)
 
+    async def list_sweep(self, voltages: Sequence[float]) -> Readings:
+        """Source ``voltages`` in the order given and read (V, I) at each, in one ``:READ?``
+        of the instrument's source list (at most 100 voltages, any spacing). The output is
+        set to the first voltage before and returns there after; it stays on."""
+        v = [float(x) for x in voltages]
+        if not 1 <= len(v) <= scpi.LIST_POINTS or not all(np.isfinite(v)):
+            raise ValueError(f"a list sweep takes 1-{scpi.LIST_POINTS} finite voltages")
+        return await self._call(self._list, v)
+
+    def _list(self, v: list[float]) -> Readings:
+        self._write(f":SOUR:VOLT {v[0]:.10g}")  # where it waits before and after the list
+        for line in scpi.list_lines(v):
+            self._write(line)
+        self._output(True)
+        self.level_v = v[0]
+        try:
+            text = self._query(":READ?", len(v) * self._reading_s())
+        except BaseException:
+            self.level_v = max(v, key=abs)  # stopped mid-list: assume the worst
+            raise
+        finally:
+            for line in scpi.end_sweep_lines():
+                self._write(line)
+        return scpi.parse_readings(text, expected=len(v))
+
     async def measure_current(self, level: float) -> float:
         """One reading at ``level`` volts (NaN on overflow)."""
         return float((await self._call(self._point, float(level))).current[0])

@@ -72,6 +72,19 @@ def sweep_lines(start: float, stop: float, points: int) -> list[str]:
     ]
 
 
+LIST_POINTS = 100  # the most voltages a 2400's source list holds
+
+
+def list_lines(voltages: Sequence[float]) -> list[str]:
+    """The source list sweep: one trigger per voltage, in the order given, then one ``:READ?``
+    (the adaptive sweep's coarse-to-fine points, which no staircase can step through)."""
+    return [
+        ":SOUR:LIST:VOLT " + ",".join(f"{v:.10g}" for v in voltages),
+        ":SOUR:VOLT:MODE LIST",
+        f":TRIG:COUN {len(voltages):d}",
+    ]
+
+
 def end_sweep_lines() -> list[str]:
     """Back to fixed mode after a sweep; the output already sits at the bias level."""
     return [":SOUR:VOLT:MODE FIX", ":TRIG:COUN 1"]

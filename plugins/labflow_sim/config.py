@@ -11,6 +11,7 @@
     faults: {rates: {marlin: {corrupt: 0.01}},                  # faults.FaultsConfig
              events: [{device: marlin, kind: disconnect, at_s: 60, duration_s: 2}]}
     bench:  realistic      # or ideal, or {preset: ideal, arm_length_error_mm: 0.4} (realism)
+    iv:     {nonlinear_share: 0.2, hysteretic_share: 0.2}     # ivlaw.IvConfig (all ohmic)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from labflow_sim.camera import CameraConfig
 from labflow_sim.faults import FaultsConfig
 from labflow_sim.gauge import GaugeConfig
+from labflow_sim.ivlaw import IvConfig
 from labflow_sim.keithley import KeithleyConfig
 from labflow_sim.leds import LedConfig
 from labflow_sim.marlin import MarlinConfig
@@ -53,6 +55,8 @@ class SimConfig(BaseModel):
     bench: BenchConfig = Field(
         default_factory=BenchConfig, description="a real bench's errors (realistic), none "
         "(ideal), or {preset: ..., <error>: value} with per-error overrides")
+    iv: IvConfig = Field(default_factory=IvConfig, description="films that are not ohmic "
+                         "(nonlinear, hysteretic); none by default")
 
     @field_validator("look")
     @classmethod

@@ -47,6 +47,7 @@ from labflow_sim.faults import FaultPlan
 from labflow_sim.gantry import Gantry
 from labflow_sim.gauge import Gauge
 from labflow_sim.head import ProbeHead
+from labflow_sim.ivlaw import IvLaw
 from labflow_sim.keithley import KeithleySim
 from labflow_sim.leds import LedBoard
 from labflow_sim.marlin import MarlinSim
@@ -163,7 +164,10 @@ class SimLab:
         gauge_port = self._port("profilometer")
         self.gauge = Gauge(cfg.profilometer, self.gantry, gauge_port.write_line, seed)
         self._wire(gauge_port, self.gauge.on_line, self.gauge.unplugged, self.gauge.start)
-        self.keithley = KeithleySim(cfg.keithley, self.conductance, self.faults, self.truth, seed)
+        # Films that are not ohmic, where the config asks for them (None: all are).
+        self.iv = IvLaw(cfg.iv, seed, self._film_under_probe) if cfg.iv.active else None
+        self.keithley = KeithleySim(cfg.keithley, self.conductance, self.faults, self.truth, seed,
+                                    self.iv)
         await self.keithley.start()
 
         for port in self.ports.values():
@@ -375,6 +379,11 @@ class SimLab:
         g = float(g_dark + self.leds.illumination(t) * g_ph)
         contact = self.gantry.contact
         return g if contact is None else contact.reading(g, self._contact_rng)
+
+    def _film_under_probe(self) -> int:
+        """The index of the film the whole contact line lies on, -1 when there is none."""
+        state = self.gantry.probe()
+        return int(self.slide.segment_film(state.a, state.b)) if state.closed else -1
 
     def events(self, kind: str | None = None) -> list[dict]:
         """The truth log's events so far, optionally of one kind."""

@@ -59,7 +59,7 @@ class Instrument:
         self.last: list[Reading] = []
         self.registers = {"SRE": 0, "ESE": 0, "MEAS": 0, "QUES": 0, "OPER": 0}
         self._t_ref = 0.0
-        self._level = 0.0
+        self._terminals = 0.0
         self._answer_readings = 0  # readings formatted into the answer being built
         self.tree = ScpiTree()
         self._build_tree()
@@ -67,7 +67,16 @@ class Instrument:
     @property
     def output_level(self) -> float:
         """What the terminals carry now: the sweep point being read, the level, or 0 (off)."""
-        return self._level
+        return self._terminals
+
+    @property
+    def _level(self) -> float:
+        return self._terminals
+
+    @_level.setter
+    def _level(self, level: float) -> None:
+        self._terminals = level
+        self.physics.bias(level)  # a film that is not ohmic follows its bias
 
     async def execute(self, commands: Sequence[Command]) -> tuple[list[str], int]:
         """Run one message's commands: the answers of its queries, and how many readings

@@ -7,6 +7,10 @@ fixed current range it overflows past the range. Sourcing current, the voltage c
 compliance. Noise is a floor, a part of the range and a part of the current, scaled by
 1 / sqrt(NPLC x filter count).
 
+A film whose current is not ohmic (``iv`` in the config, :mod:`labflow_sim.ivlaw`) reads
+G times the law's voltage in place of G times the source level; the law hears every level the
+terminals take (:meth:`ReadingModel.bias`).
+
 Every reading costs the source delay plus the trigger delay plus the integration, NPLC / line
 frequency per A/D conversion (one per measured function, times the filter count when the
 filter is on, doubled by autozero's reference conversions), plus ``reading_overhead_s``.
@@ -22,6 +26,8 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from labflow_sim.ivlaw import IvLaw
 
 OVERFLOW = 9.91e37  # what a 2400 sends for a reading it cannot give
 ELEMENTS = ("VOLT", "CURR", "RES", "TIME", "STAT")  # a reading's fields, in the order sent
@@ -144,11 +150,17 @@ class ReadingModel:
     """Readings from settings, on the lab's clock, with the instrument's own noise stream."""
 
     def __init__(self, config: KeithleyConfig, sample: Callable[[float], float],
-                 seed: int) -> None:
+                 seed: int, iv: IvLaw | None = None) -> None:
         self.config = config
         self.limits = MODELS[config.model]
         self.sample = sample
+        self.iv = iv  # None: every film is ohmic
         self.rng = np.random.default_rng([seed, 0x2400])
+
+    def bias(self, level: float) -> None:
+        """The terminals take ``level`` volts now (0 with the output off)."""
+        if self.iv is not None:
+            self.iv.bias(level, _loop_time())
 
     def point_time(self, s: Settings) -> tuple[float, float]:
         """(delays, integration) of one reading, in seconds."""
@@ -202,7 +214,7 @@ class ReadingModel:
         status |= (1 << 13) * ("RES" in s.sense) | (1 << 22) * s.remote_sense
         if s.function == "VOLT":
             status |= 1 << 14
-            v, i = level, g * level
+            v, i = level, g * (level if self.iv is None else self.iv.volts(level, t))
             limit = s.protection["CURR"]
             rng = fit_range(self.limits.i_ranges, min(abs(i), limit)) if s.meas_auto["CURR"] \
                 else s.meas_range["CURR"]
@@ -225,3 +237,10 @@ class ReadingModel:
         volt = v if ("VOLT" in s.sense or s.function == "VOLT") else OVERFLOW
         curr = i if ("CURR" in s.sense or s.function == "CURR") else OVERFLOW
         return Reading(volt, curr, res, stamp, status)
+
+
+def _loop_time() -> float:
+    try:
+        return asyncio.get_running_loop().time()
+    except RuntimeError:  # set up before the lab's loop runs: the start of time
+        return 0.0

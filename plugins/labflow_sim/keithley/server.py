@@ -14,6 +14,7 @@ from typing import Any
 
 from labflow import clock
 from labflow_sim.faults import FaultPlan
+from labflow_sim.ivlaw import IvLaw
 from labflow_sim.keithley.commands import Instrument
 from labflow_sim.keithley.physics import KeithleyConfig, ReadingModel
 from labflow_sim.scpi import ScpiError, parse_commands
@@ -23,10 +24,10 @@ class KeithleySim:
     """The instrument on the wire: SCPI in, readings out, on the lab's clock."""
 
     def __init__(self, config: KeithleyConfig, sample: Callable[[float], float],
-                 plan: FaultPlan, log: Any, seed: int) -> None:
+                 plan: FaultPlan, log: Any, seed: int, iv: IvLaw | None = None) -> None:
         self.config = config
         self.plan = plan
-        self.instrument = Instrument(ReadingModel(config, sample, seed), plan, log)
+        self.instrument = Instrument(ReadingModel(config, sample, seed, iv), plan, log)
         self._server: asyncio.AbstractServer | None = None
         self._lock = asyncio.Lock()
         self._conns: set[asyncio.StreamWriter] = set()

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, model_validator
 
 from labflow import clock as clocks
 from labflow.effector import ContactEffector, ContactParams, Lap, device_estimate
@@ -46,6 +46,7 @@ from labflow.protocols import (
     MeasurementSchema,
     SourceMeter,
 )
+from labflow_fourpoint.adaptive_sweep import SweepParams, SweepRecord, adaptive_sweeps
 from labflow_fourpoint.analysis import (
     QualityLimits,
     contact_spread,
@@ -130,6 +131,16 @@ class FourPointParams(ContactParams):
     drift_settle_s: float = Field(
         1.0, ge=0, le=60, description="extra wait under the LEDs before a re-measure's sweep: "
         "its few points must see the light fully risen, or the rise reads as a loss")
+    sweep: SweepParams = Field(
+        SweepParams(), description="full (the paper's sweep) or adaptive: "
+        "{mode: adaptive, tolerance: 0.01, min_points: 8, max_points: 20, max_bend: 0.01}")
+
+    @model_validator(mode="after")
+    def _adaptive_fits(self) -> FourPointParams:
+        if self.sweep.mode == "adaptive" and self.sweep.max_points >= self.points:
+            raise ValueError(f"sweep.max_points ({self.sweep.max_points}) must be below "
+                             f"points ({self.points}): past it the full sweep is taken")
+        return self
 
 
 @dataclass
@@ -169,6 +180,7 @@ class Readings:
     seat: Seat
     contact: Contact  # the contact as it was measured (pressed or re-seated)
     lit_s: float = math.nan  # the LEDs' lit time at the middle of the lit sweep
+    sweep: SweepRecord | None = None  # what the adaptive sweep did (None: the full sweep)
 
 
 async def run_sweep(meter: Any, voltages: np.ndarray, mode: str | None) -> Sweep:
@@ -207,11 +219,25 @@ class FourPointProbe(ContactEffector):
             "led_sample": FieldSpec("float", "", "intensity the reference re-measure just "
                                     "before this contact gave (NaN: none)"),
             "led_reference": FieldSpec("bool", "", "this contact is its slide's reference"),
+            # Only with sweep mode adaptive:
+            "sweep_points": FieldSpec("int", "", "voltages per curve in the stored sweep"),
+            "sweep_taken": FieldSpec("int", "", "readings taken, dark and lit, adaptive and "
+                                     "full"),
+            "sweep_fell_back": FieldSpec("bool", "", "the adaptive sweep fell back to the full"),
+            "sweep_reason": FieldSpec("str", "", "why it fell back (nonlinear dark, "
+                                      "hysteretic lit, interval, compliance dark, ...), or "
+                                      "'no signal'; empty when it stopped within tolerance"),
+            "g_ph_ci_rel": FieldSpec("float", "", "G_ph's 95 % half-width over G_ph at the "
+                                     "adaptive sweep's last stage"),
         },
         arrays={
-            "voltage": ArraySpec("V", "sourced voltage at each point"),
+            "voltage": ArraySpec("V", "sourced voltage at each point, in the order taken"),
             "i_dark": ArraySpec("A", "current in the dark"),
             "i_light": ArraySpec("A", "current under the LEDs"),
+            "adaptive_voltage": ArraySpec("V", "an adaptive sweep's points before it fell "
+                                          "back, in the order taken"),
+            "adaptive_i_dark": ArraySpec("A", "their dark currents (NaN: not reached)"),
+            "adaptive_i_light": ArraySpec("A", "their lit currents (NaN: not reached)"),
         },
     )
 
@@ -238,7 +264,8 @@ class FourPointProbe(ContactEffector):
         """Two sweeps (the meter's estimate), the LEDs' settle (the board's) and the contact
         settle; the contact check's burst, and a share of the reference's re-measure (its
         short lit sweep and the LEDs' settle, once in ``drift_every`` contacts)."""
-        sweep = device_estimate(graph, "meter", "estimate_sweep_s", params.points)
+        points = params.sweep.min_points if params.sweep.mode == "adaptive" else params.points
+        sweep = device_estimate(graph, "meter", "estimate_sweep_s", points)
         settle = device_estimate(graph, "light", "estimate_settle_s")
         short = device_estimate(graph, "meter", "estimate_sweep_s", params.drift_points)
         if sweep is None or settle is None or short is None:
@@ -293,21 +320,54 @@ class FourPointProbe(ContactEffector):
             lap("contact_check")
             if seat.failed:
                 return Readings(None, None, seat, contact)
-            dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
-            lap("dark_sweep")
-            await self._lights_on()
-            lap("led_settle")
-            start = self._lit_now()
-            lit = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
-            lit_s = 0.5 * (start + self._lit_now())
-            lap("lit_sweep")
+            dark, lit, lit_s, record = await self._sweeps(lap)
         finally:
             await self._safe_contact()
             lap("safe")
         if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
             await self.light.wait_dark()
             lap("decay_in_contact")
-        return Readings(dark, lit, seat, contact, lit_s)
+        return Readings(dark, lit, seat, contact, lit_s, record)
+
+    async def _sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float, SweepRecord | None]:
+        """Dark and lit: the paper's full sweeps, or the adaptive sweep where it is chosen."""
+        if self.p.sweep.mode == "full":
+            return (*await self.full_sweeps(lap), None)
+        out = await adaptive_sweeps(self, self.p.sweep, self.voltages, self.limits, lap)
+        return Sweep(*out.dark), Sweep(*out.lit), out.lit_s, out.record
+
+    async def full_sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float]:
+        """The paper's sweeps, LEDs off to on: every voltage dark, then every one lit."""
+        dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+        lap("dark_sweep")
+        await self._lights_on()
+        lap("led_settle")
+        start = self._lit_now()
+        lit = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+        lit_s = 0.5 * (start + self._lit_now())
+        lap("lit_sweep")
+        return dark, lit, lit_s
+
+    # -- the adaptive sweep's host (adaptive_sweep.Host) --
+
+    async def list_sweep(self, voltages: np.ndarray) -> Sweep:
+        """The voltages in the order given: the meter's list sweep where it has one."""
+        if hasattr(self.meter, "list_sweep"):
+            r = await self.meter.list_sweep(voltages)
+            return Sweep(np.asarray(r.voltage), np.asarray(r.current), list(r.flags))
+        return await run_sweep(self.meter, voltages, "point")
+
+    async def lights(self, on: bool) -> None:
+        """On and settled, or off and dark again (the decay waited out)."""
+        if on:
+            await self._lights_on()
+            return
+        await self.light.off()
+        self._lights_out()
+        await self._wait_dark()
+
+    def lit_now(self) -> float:
+        return self._lit_now()
 
     async def _wait_dark(self) -> None:
         if hasattr(self.light, "wait_dark"):
@@ -533,6 +593,11 @@ class FourPointProbe(ContactEffector):
             "led_reference": reference,
         }
         arrays = {"voltage": dark.voltage, "i_dark": dark.current, "i_light": lit.current}
+        if r.sweep is not None:
+            fields.update(_sweep_fields(r.sweep))
+            if r.sweep.adaptive is not None:
+                arrays.update(zip(("adaptive_voltage", "adaptive_i_dark", "adaptive_i_light"),
+                                  r.sweep.adaptive, strict=True))
         status = "measured" if fit.ok else "flagged"
         reason = "" if fit.ok else "flagged: " + ", ".join(fit.flags)
         return Measurement(film.id, index, pose, status, fit.ok, reason, fields, arrays)
@@ -616,6 +681,12 @@ def spread_out(poses: Sequence[Pose], n: int) -> list[Pose]:
         chosen.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.hypot(*(xy - xy[chosen[-1]]).T))
     return [poses[i] for i in chosen]
+
+
+def _sweep_fields(record: SweepRecord) -> dict[str, Any]:
+    return {"sweep_points": record.points, "sweep_taken": record.taken,
+            "sweep_fell_back": record.fell_back, "sweep_reason": record.reason,
+            "g_ph_ci_rel": record.ci_rel}
 
 
 def _finite(value: Any) -> bool:

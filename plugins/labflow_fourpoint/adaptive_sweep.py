@@ -246,15 +246,19 @@ def slope_se(v: np.ndarray, i: np.ndarray) -> tuple[float, float]:
 
 def interval(v: np.ndarray, i_dark: np.ndarray, i_light: np.ndarray) -> tuple[float, float]:
     """G_ph = G_lit - G_dark and its 95 % half-width, from the two fits' standard errors
-    (Student's t on n - 2 degrees of freedom; NaN with fewer than 3 points)."""
+    (Student's t, its degrees of freedom Welch-Satterthwaite's for the two fits' n - 2 each;
+    NaN with fewer than 3 points)."""
     ok = np.isfinite(v) & np.isfinite(i_dark) & np.isfinite(i_light)
     n = int(ok.sum())
     if n < 3:
         return math.nan, math.nan
     g_lit, se_lit = slope_se(v[ok], i_light[ok])
     g_dark, se_dark = slope_se(v[ok], i_dark[ok])
-    t = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 2))
-    return g_lit - g_dark, t * math.hypot(se_lit, se_dark)
+    var = se_lit**2 + se_dark**2
+    quartic = se_lit**4 + se_dark**4
+    dof = (n - 2) * var**2 / quartic if quartic > 0 else n - 2
+    t = float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof))
+    return g_lit - g_dark, t * math.sqrt(var)
 
 
 async def adaptive_sweeps(host: Host, p: SweepParams, grid: np.ndarray, limits: QualityLimits,

@@ -1,11 +1,12 @@
-"""labflow_fourpoint's benchmarks, ``labflow bench measure``, ``campaign`` and ``placement``
-(docs/benchmarks.md), and the code only they and the tests use.
+"""labflow_fourpoint's benchmarks, ``labflow bench measure``, ``campaign``, ``placement`` and
+``sweep`` (docs/benchmarks.md), and the code only they and the tests use.
 
 This entry holds each benchmark's name, help and arguments; the timed code imports only when
 a benchmark runs: ``measure`` and ``campaign`` (the two tables), ``throughput`` (the paper's
 procedure against labflow's under the timing model), ``soak`` (SIGKILL and ``--resume``),
 ``simrecipe`` (the hand-placed-poses recipe on the simulated lab), ``placement`` (where
-contacts really land, ideal bench against realistic, scored against the simulator's truth).
+contacts really land, ideal bench against realistic, scored against the simulator's truth),
+``sweep`` (the paper's full sweep against the adaptive sweep on the same contacts).
 """
 
 from __future__ import annotations
@@ -74,7 +75,38 @@ class PlacementBench:
         return run(args)
 
 
-def benchmarks() -> dict[str, MeasureBench | CampaignBench | PlacementBench]:
+class SweepBench:
+    help = "the paper's full sweep vs the adaptive sweep on the same contacts (simulated lab)"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--films", type=int, default=35, help="films, a contact each (2-35)")
+        parser.add_argument("--seed", type=int, default=0, help="simulated slide and bench")
+        parser.add_argument("--bench", choices=("realistic", "ideal"), default="realistic",
+                            help="the simulated bench's errors")
+        parser.add_argument("--nonlinear-share", type=_share, default=0.2,
+                            help="share of films with a bent I-V (the simulator's iv section)")
+        parser.add_argument("--hysteretic-share", type=_share, default=0.2,
+                            help="share of films whose current lags the bias")
+        parser.add_argument("--tolerance", type=float, default=0.01,
+                            help="the adaptive sweep's G_ph tolerance")
+        parser.add_argument("--min-points", type=int, default=8,
+                            help="the adaptive sweep's first stage, voltages per curve")
+        parser.add_argument("--json", metavar="FILE", help="also write the figures here")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_fourpoint.bench.sweep import run
+
+        return run(args)
+
+
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"a share is between 0 and 1, not {text}")
+    return value
+
+
+def benchmarks() -> dict[str, MeasureBench | CampaignBench | PlacementBench | SweepBench]:
     """Name -> benchmark, for ``labflow_register_benchmarks``."""
     return {"measure": MeasureBench(), "campaign": CampaignBench(),
-            "placement": PlacementBench()}
+            "placement": PlacementBench(), "sweep": SweepBench()}

@@ -2,7 +2,7 @@
 
 The paper's sweep takes every voltage of its grid (40 from -40 to 40 V), dark and then lit.
 The adaptive sweep (``sweep: {mode: adaptive}`` in the ``fourpoint`` params) takes the same
-grid's voltages in coarse-to-fine order (:func:`coarse_to_fine`: the ends, the middle, then
+grid's voltages in coarse-to-fine order (:func:`coarse_to_fine`: the middle, the ends, then
 each time the voltage farthest from those taken), in stages of ``min_points`` per curve, then
 twice as many, up to ``max_points``. Each stage is one list sweep per curve, so the points of
 a stage jump about the range rather than climbing it. After each stage, with both curves on
@@ -131,12 +131,17 @@ class Outcome:
 
 
 def coarse_to_fine(n: int) -> list[int]:
-    """Indices 0..n-1 of a grid, coarse to fine: both ends, then each time the index farthest
-    from every one taken (the lowest of equals)."""
+    """Indices 0..n-1 of a grid, coarse to fine: the middle, both ends, then each time the
+    index farthest from every one taken (the lowest of equals).
+
+    The middle comes first because a sweep's first reading is the one nearest the LEDs'
+    switch-on, where the light is still rising (0.2 % short of full 0.28 s after the 1 s
+    settle): near 0 V that costs the photocurrent nothing, at an end it tilts the line."""
     if n <= 2:
         return list(range(n))
-    order = [0, n - 1]
-    gap = np.minimum(np.arange(n), n - 1 - np.arange(n)).astype(float)
+    order = [(n - 1) // 2, 0, n - 1]
+    index = np.arange(n)
+    gap = np.min([np.abs(index - k) for k in order], axis=0).astype(float)
     gap[order] = -1
     while len(order) < n:
         k = int(np.argmax(gap))

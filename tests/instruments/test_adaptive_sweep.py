@@ -36,8 +36,8 @@ G_DARK, G_PH = 2e-10, 2e-8
 def test_coarse_to_fine_takes_every_index_once_ends_first_and_spreads_each_prefix():
     order = coarse_to_fine(40)
     assert sorted(order) == list(range(40))
-    assert order[:3] == [0, 39, 19]
-    assert coarse_to_fine(5) == [0, 4, 2, 1, 3]
+    assert order[:3] == [19, 0, 39]  # the middle first: nearest 0 V while the LEDs rise
+    assert coarse_to_fine(5) == [2, 0, 4, 1, 3]
     for k in (4, 8, 16):  # each stage's points leave no wide hole in the range
         taken = np.sort(GRID[order[:k]])
         assert np.diff(taken).max() <= 2 * 80 / (k - 1) + 1e-9

@@ -7,7 +7,9 @@
 * benchmark ``campaign`` (the paper's procedure against labflow's under the timing model, the
   campaign recipe's wall time and memory);
 * benchmark ``placement`` (where contacts really land on an ideal and a realistic simulated
-  bench, against the simulator's truth).
+  bench, against the simulator's truth);
+* benchmark ``sweep`` (the paper's full sweep against the opt-in adaptive sweep,
+  :mod:`labflow_fourpoint.adaptive_sweep`, on the same contacts).
 
 See docs/instruments.md.
 """

@@ -211,3 +211,39 @@ def test_params_are_checked_with_one_clear_line():
     with pytest.raises(ValidationError, match="mode"):
         FourPointParams(sweep={"mode": "fast"})
     assert FourPointParams().sweep.mode == "full"  # the paper's sweep unless asked
+
+
+def _row(film, valid, g, **sweep):
+    return {"film": film, "pose": 0, "valid": valid, "fields": {"g_ph_S": g, **sweep}}
+
+
+def test_bench_sweep_compares_the_same_contacts_and_counts_fall_backs_by_kind():
+    from labflow_fourpoint.bench.sweep import compare
+
+    full = [_row("A1", True, 1.0e-8), _row("A2", True, 2.0e-8), _row("A3", True, 3.0e-8),
+            _row("A4", False, math.nan)]
+    full = [r | {"arrays": {"voltage": np.zeros(40)}} for r in full]
+    adaptive = [
+        _row("A1", True, 1.01e-8, sweep_fell_back=False, sweep_taken=16),
+        _row("A2", True, 2.0e-8, sweep_fell_back=True, sweep_taken=88),
+        _row("A3", True, 2.97e-8, sweep_fell_back=False, sweep_taken=16),
+        _row("A4", False, math.nan, sweep_fell_back=True, sweep_taken=96),
+    ]
+    kinds = {"A1": "ohmic", "A2": "nonlinear", "A3": "ohmic", "A4": "hysteretic"}
+    r = compare(full, adaptive, kinds)
+    assert r["contacts"] == 4 and r["compared"] == 3  # A4 is valid in neither
+    assert r["fallback_rate"] == 0.5
+    assert r["fallback_by_kind"]["ohmic"] == {"contacts": 2, "fell_back": 0}
+    assert r["fallback_by_kind"]["hysteretic"] == {"contacts": 1, "fell_back": 1}
+    assert r["readings_per_contact"] == {"full": 80.0, "adaptive": 54.0}
+    stopped = r["g_ph_diff"]["stopped"]
+    assert stopped["n"] == 2 and stopped["median"] == pytest.approx(0.01)
+    assert r["g_ph_diff"]["fell_back"]["median"] == pytest.approx(0.0)
+
+
+def test_bench_sweep_refuses_a_bad_film_count_in_one_line(capsys):
+    from labflow.cli import main
+
+    assert main(["bench", "sweep", "--films", "1"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [err] and "--films must be between 2 and 35" in err

@@ -231,7 +231,7 @@ class FourPointProbe(ContactEffector):
                                      "adaptive sweep's last stage"),
         },
         arrays={
-            "voltage": ArraySpec("V", "sourced voltage at each point, in the order taken"),
+            "voltage": ArraySpec("V", "sourced voltage at each point"),
             "i_dark": ArraySpec("A", "current in the dark"),
             "i_light": ArraySpec("A", "current under the LEDs"),
             "adaptive_voltage": ArraySpec("V", "an adaptive sweep's points before it fell "

@@ -3,6 +3,10 @@
 Film regions come from ``Store.film_objects()`` (the masks or polygons the store kept). A film
 without a kept region (an older store) has region None, and the analyser maps it over an
 approximate disc (``labflow_maps.interpolate.approximate_region``).
+
+The films are stored as imaged; a registered slide's poses as measured, on the bed. So each
+contact is taken back onto the slide as imaged, through the run's own registration of its
+slide (``Store.slide_records()``), before it is mapped over its film.
 """
 
 from __future__ import annotations
@@ -10,7 +14,7 @@ from __future__ import annotations
 import math
 import sqlite3
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -63,8 +67,13 @@ def load_run(run_dir: str | Path, with_arrays: bool = False) -> RunData:
         if not rows:
             raise UsageError(f"{run_dir}: the run has no measurements")
         by_batch: dict[str, list[Measurement]] = defaultdict(list)
+        back = imaged_from_bed(store)
         for row in rows:
-            by_batch[row["batch"]].append(measurement_from_row(row))
+            m = measurement_from_row(row)
+            motion = back.get(row["batch"])
+            if motion is not None:
+                m = replace(m, pose=motion.pose(m.pose))
+            by_batch[row["batch"]].append(m)
         for batch, film in film_objects(store):
             data.films.setdefault(batch, []).append(film)
         data.measurements = {b: by_batch.get(b, []) for b in data.films}
@@ -87,6 +96,16 @@ def measurement_from_row(row: dict[str, Any]) -> Measurement:
         pose=Pose(float(row["x_mm"]), float(row["y_mm"]), float(row["yaw_deg"])),
         status=row["status"], valid=bool(row["valid"]), reason=row.get("reason", ""),
         fields=fields, arrays=dict(row.get("arrays", {})), t_sim=row.get("t_sim") or 0.0)
+
+
+def imaged_from_bed(store: Store) -> dict[str, Any]:
+    """Batch -> the rigid motion from the bed back to the slide as imaged, for every slide
+    the run registered (a refused or absent registration leaves its poses as they are)."""
+    from labflow_vision.registration import RigidMotion
+
+    records = getattr(store, "slide_records", dict)().get("registration", {})
+    return {batch: RigidMotion.from_record(r).inverse() for batch, r in records.items()
+            if "refused" not in r and "center_mm" in r}
 
 
 def film_objects(store: Store) -> list[tuple[str, Film]]:

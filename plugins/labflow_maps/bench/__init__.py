@@ -1,27 +1,55 @@
-"""labflow_maps's benchmark, ``labflow bench maps`` (docs/benchmarks.md).
+"""labflow_maps's benchmark, ``labflow bench maps`` (docs/benchmarks.md, docs/analysis.md).
 
-This entry holds the benchmark's name, help and arguments; its code (``flags``: simulated
-slides, spread contacts, the flag's rates) imports only when it runs.
+This entry holds the benchmark's name, help and arguments; its code imports only when it runs:
+``flags`` (simulated slides, spread contacts reading the truth, the flag's rates) by default,
+``pipeline`` (real simulated runs, adaptive contacts on and off, judged by ``judge``) with
+``--pipeline``.
 """
 
 from __future__ import annotations
 
 import argparse
 
+SAMPLED_SEED, PIPELINE_SEED = 1000, 3000  # first slides: the flag's tuning seeds; held out
+
 
 class MapsBench:
-    help = "non-uniformity flag on simulated slides: detection and false-alarm rates"
+    help = "non-uniformity flag and maps on simulated slides: detection, false alarms, map error"
 
     def configure(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--slides", type=int, default=20, help="simulated slides (35 films)")
-        parser.add_argument("--seed", type=int, default=1000, help="first slide's seed")
-        parser.add_argument("--k", type=int, default=3, help="contacts per film")
+        parser.add_argument("--pipeline", action="store_true",
+                            help="run the simulated pipeline (adaptive contacts on and off) "
+                            "instead of sampling the truth")
+        parser.add_argument("--slides", type=int, default=None,
+                            help="simulated slides of 35 films (default 20; 4 with --pipeline)")
+        parser.add_argument("--seed", type=int, default=None,
+                            help=f"first slide's seed (default {SAMPLED_SEED}; held-out "
+                            f"{PIPELINE_SEED} with --pipeline)")
+        parser.add_argument("--k", type=int, default=3, help="contacts per film (sampled)")
         parser.add_argument("--noise", type=float, default=0.003,
-                            help="relative measurement noise (lognormal sigma)")
+                            help="relative measurement noise (lognormal sigma; sampled)")
+        parser.add_argument("--arm", choices=("both", "fixed", "adaptive"), default="both",
+                            help="which arms to run (--pipeline)")
+        parser.add_argument("--policy", default="disagreement",
+                            help="the adaptive arm's contact policy (--pipeline)")
+        parser.add_argument("--max-extra", type=int, default=3,
+                            help="the adaptive arm's extra contacts per film, at most")
+        parser.add_argument("--recipe", help="campaign recipe to run (--pipeline; default "
+                            "recipes/photoconductivity-campaign.yaml)")
+        parser.add_argument("--json", help="write the figures here (--pipeline)")
+        parser.add_argument("--keep", help="keep the runs in this new folder (--pipeline)")
 
     def run(self, args: argparse.Namespace) -> int:
+        if getattr(args, "pipeline", False):
+            from labflow_maps.bench.pipeline import run as run_pipeline
+
+            args.slides = 4 if args.slides is None else args.slides
+            args.seed = PIPELINE_SEED if args.seed is None else args.seed
+            return run_pipeline(args)
         from labflow_maps.bench.flags import run
 
+        args.slides = 20 if args.slides is None else args.slides
+        args.seed = SAMPLED_SEED if args.seed is None else args.seed
         return run(args)
 
 

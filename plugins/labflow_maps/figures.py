@@ -16,6 +16,7 @@ from labflow.geometry import Pose
 from labflow.protocols import Measurement
 
 FLAG_COLOUR = "#d62728"
+EXTRA_COLOUR = "#ff7f0e"  # an extra (adaptive) contact
 _RELATIVE_SPAN = (0.5, 1.5)  # per-film maps: value / film median, clipped to this
 
 
@@ -46,10 +47,14 @@ def _draw_outline(ax: Any, m: Mapping[str, Any]) -> None:
 
 
 def _draw_contacts(ax: Any, film: Mapping[str, Any], probe_mm: float, lw: float = 1.2) -> None:
-    for pose, v in zip(film["poses"], film["values"], strict=True):
+    """Planned contacts in black, extra (adaptive) ones in their own colour; dotted red: not
+    counted."""
+    extra = film.get("adaptive") or [False] * len(film["poses"])
+    for pose, v, more in zip(film["poses"], film["values"], extra, strict=True):
         a, b = Pose(*pose).endpoints(probe_mm)
         ok = v is not None and math.isfinite(v)
-        ax.plot([a[0], b[0]], [a[1], b[1]], color="k" if ok else FLAG_COLOUR, lw=lw,
+        colour = (EXTRA_COLOUR if more else "k") if ok else FLAG_COLOUR
+        ax.plot([a[0], b[0]], [a[1], b[1]], color=colour, lw=lw,
                 ls="-" if ok else ":", solid_capstyle="round")
 
 
@@ -92,7 +97,8 @@ def slide_overview(results: Sequence[Mapping[str, Any]], path: Path, title: str,
     ax.margins(0.04)
     if ax.get_ylim()[0] < ax.get_ylim()[1]:
         ax.invert_yaxis()
-    ax.set_title(title + "  (red circle: non-uniformity flag; dotted: contact not counted)",
+    ax.set_title(title + "  (red circle: non-uniformity flag; orange: extra contact; dotted: "
+                 "contact not counted)",
                  fontsize=9, pad=14)
     if image is not None:
         fig.colorbar(image, ax=ax, shrink=0.8, label=label)
@@ -137,7 +143,8 @@ def film_grid(results: Sequence[Mapping[str, Any]], path: Path, title: str, tren
             for side in ax.spines.values():
                 side.set_edgecolor(FLAG_COLOUR)
                 side.set_linewidth(2.5)
-    fig.suptitle(title + "  (map / film median; red frame: flagged)", fontsize=9)
+    fig.suptitle(title + "  (map / film median; red frame: flagged; orange: extra contact)",
+                 fontsize=9)
     if image is not None:
         fig.colorbar(image, ax=axes, shrink=0.6, label="value / film median")
     return _save(fig, path)

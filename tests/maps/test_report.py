@@ -115,3 +115,31 @@ def test_a_two_slide_store_gets_a_figure_pair_per_slide(tmp_path, disc_film, rea
     assert re.search(r"<h2>Slide 0</h2><p>Spearman[^<]*<b>1</b>[^<]*Flagged: none\.", page)
     assert re.search(r"<h2>Slide 1</h2><p>Spearman[^<]*<b>1</b>[^<]*Flagged: "
                      r"<span class='flag'>A2</span>\.", page)
+
+
+def test_extra_contacts_are_drawn_in_their_own_colour(disc_film, three_contacts):
+    import dataclasses
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    from labflow.protocols import Measurement
+    from labflow_maps.figures import EXTRA_COLOUR, _draw_contacts
+
+    film = disc_film()
+    ms = [Measurement("F", i, p, "measured", True, fields={"g_ph_S": 1.0})
+          for i, p in enumerate(three_contacts())]
+    if "adaptive" in {f.name for f in dataclasses.fields(Measurement)}:
+        ms[2] = dataclasses.replace(ms[2], adaptive=True)
+    else:  # before the measure stage marks its extra contacts
+        ms[2].adaptive = True  # type: ignore[attr-defined]
+    result = FilmMaps().analyse_film(film, ms)
+    assert result["adaptive"] == [False, False, True]
+    fig, ax = plt.subplots()
+    _draw_contacts(ax, result, 4.5)
+    colours = [to_hex(line.get_color()) for line in ax.lines]
+    plt.close(fig)
+    assert colours == ["#000000", "#000000", EXTRA_COLOUR]

@@ -122,7 +122,7 @@ class FilmMaps:
             "pose_index": [m.pose_index for m in ms],
             "poses": [m.pose.as_list() for m in ms],
             # An extra contact a contact policy asked for (the measure stage's ``adaptive``).
-            "adaptive": [bool(getattr(m, "adaptive", False)) for m in ms],
+            "adaptive": [m.adaptive for m in ms],
             "metadata": dict(film.metadata),
             "map": {"values": grid, "mask": mask, "origin_mm": tuple(frame.origin),
                     "mm_per_px": float(frame.mm_per_px), "approximate": approximate},

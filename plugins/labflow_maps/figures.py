@@ -16,7 +16,7 @@ from labflow.geometry import Pose
 from labflow.protocols import Measurement
 
 FLAG_COLOUR = "#d62728"
-EXTRA_COLOUR = "#ff7f0e"  # an extra (adaptive) contact
+EXTRA_COLOUR = "#8c3cdc"  # an extra (adaptive) contact: violet, as in the Rerun view
 _RELATIVE_SPAN = (0.5, 1.5)  # per-film maps: value / film median, clipped to this
 
 
@@ -97,7 +97,7 @@ def slide_overview(results: Sequence[Mapping[str, Any]], path: Path, title: str,
     ax.margins(0.04)
     if ax.get_ylim()[0] < ax.get_ylim()[1]:
         ax.invert_yaxis()
-    ax.set_title(title + "  (red circle: non-uniformity flag; orange: extra contact; dotted: "
+    ax.set_title(title + "  (red circle: non-uniformity flag; violet: extra contact; dotted: "
                  "contact not counted)",
                  fontsize=9, pad=14)
     if image is not None:
@@ -143,7 +143,7 @@ def film_grid(results: Sequence[Mapping[str, Any]], path: Path, title: str, tren
             for side in ax.spines.values():
                 side.set_edgecolor(FLAG_COLOUR)
                 side.set_linewidth(2.5)
-    fig.suptitle(title + "  (map / film median; red frame: flagged; orange: extra contact)",
+    fig.suptitle(title + "  (map / film median; red frame: flagged; violet: extra contact)",
                  fontsize=9)
     if image is not None:
         fig.colorbar(image, ax=axes, shrink=0.6, label="value / film median")

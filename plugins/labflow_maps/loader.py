@@ -95,7 +95,8 @@ def measurement_from_row(row: dict[str, Any]) -> Measurement:
         film=row["film"], pose_index=int(row["pose"]),
         pose=Pose(float(row["x_mm"]), float(row["y_mm"]), float(row["yaw_deg"])),
         status=row["status"], valid=bool(row["valid"]), reason=row.get("reason", ""),
-        fields=fields, arrays=dict(row.get("arrays", {})), t_sim=row.get("t_sim") or 0.0)
+        fields=fields, arrays=dict(row.get("arrays", {})), t_sim=row.get("t_sim") or 0.0,
+        adaptive=bool(row.get("adaptive", False)))
 
 
 def imaged_from_bed(store: Store) -> dict[str, Any]:

@@ -132,10 +132,7 @@ def test_extra_contacts_are_drawn_in_their_own_colour(disc_film, three_contacts)
     film = disc_film()
     ms = [Measurement("F", i, p, "measured", True, fields={"g_ph_S": 1.0})
           for i, p in enumerate(three_contacts())]
-    if "adaptive" in {f.name for f in dataclasses.fields(Measurement)}:
-        ms[2] = dataclasses.replace(ms[2], adaptive=True)
-    else:  # before the measure stage marks its extra contacts
-        ms[2].adaptive = True  # type: ignore[attr-defined]
+    ms[2] = dataclasses.replace(ms[2], adaptive=True)  # a contact policy's extra contact
     result = FilmMaps().analyse_film(film, ms)
     assert result["adaptive"] == [False, False, True]
     fig, ax = plt.subplots()

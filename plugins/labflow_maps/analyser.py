@@ -9,7 +9,7 @@ The non-uniformity flag looks for anomalously low regions (degradation, pinholes
 measured values alone, two ways:
 
 * **within the film**: a contact reads below ``within_ratio`` times the median of the film's
-  other contacts (needs two counted contacts);
+  upper half of contacts (with two or three, the others; needs two counted contacts);
 * **against the slide's trend** (in :meth:`FilmMaps.analyse` only, as it needs the other
   films): the film's lowest contact reads below ``trend_ratio`` times what the films nearest
   in ``trend_key`` predict for it. This catches a defect under all of a film's contacts.
@@ -46,7 +46,8 @@ class FilmMapsParams(BaseModel):
         0.1, gt=0, le=5, description="map resolution (None: the film mask's own)")
     sigma_mm: float = Field(1.0, gt=0, le=50, description="Gaussian kernel width")
     within_ratio: float = Field(
-        0.85, gt=0, lt=1, description="flag a contact below this x the film's other contacts")
+        0.85, gt=0, lt=1,
+        description="flag a contact below this x the film's upper half of contacts")
     trend_ratio: float = Field(
         0.65, gt=0, lt=1,
         description="flag a film whose lowest contact is below this x the trend")
@@ -132,7 +133,7 @@ class FilmMaps:
             result["flagged"] = True
             result["flag_reason"] = (
                 f"contact {_lowest(result)} reads {result['within_ratio']:.3f}x the film's "
-                f"other contacts (< {p.within_ratio:g})")
+                f"upper contacts (< {p.within_ratio:g})")
         return result
 
     # --- one slide ------------------------------------------------------------------------
@@ -178,15 +179,19 @@ class FilmMaps:
 
 
 def within_ratio(values: np.ndarray) -> float | None:
-    """The lowest counted value over the median of the film's other counted values.
+    """The lowest counted value over the median of the film's upper half of counted values
+    (its n - n // 2 highest: with two or three values, the others).
 
-    The lowest value always has the lowest such ratio. None with fewer than two values, or
-    when the others' median is not positive (a ratio to it would mean nothing).
+    The upper half, not all the others: a film given extra contacts because they disagree
+    often has a defect under several of them, and the median of all the others would then
+    be a low one, hiding the defect. None with fewer than two values, or when the reference
+    is not positive (a ratio to it would mean nothing).
     """
     v = np.sort(np.asarray(values, float)[np.isfinite(values)])
-    if len(v) < 2 or np.median(v[1:]) <= 0:
+    if len(v) < 2:
         return None
-    return float(v[0] / np.median(v[1:]))
+    reference = float(np.median(v[len(v) // 2:]))
+    return float(v[0] / reference) if reference > 0 else None
 
 
 def _lowest(result: dict[str, Any]) -> int:

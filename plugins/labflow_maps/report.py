@@ -151,7 +151,7 @@ def render_html(data: Any, slides: Mapping[str, Mapping[str, Any]],
              f"<p class='note'>Maps: Gaussian-weighted average of the contact values "
              f"(kernel {p.sigma_mm:g} mm, distance to each {p.probe_mm:g} mm contact segment); "
              f"spread: median absolute deviation. Flag: a contact below {p.within_ratio:g}x "
-             f"the film's other contacts and below {p.confirm_ratio:g}x the slide's trend "
+             f"the film's upper half of contacts and below {p.confirm_ratio:g}x the slide's trend "
              f"against {esc(p.trend_key)}, or the lowest below {p.trend_ratio:g}x that "
              f"trend.</p>"]
     rough = [r["film"] for res in slides.values() for r in res["films"] if r["map"]["approximate"]]

@@ -150,3 +150,16 @@ def test_a_within_film_low_must_also_be_low_against_the_trend(
     f4 = result["films"][4]
     assert f4["within_ratio"] == pytest.approx(0.7, abs=0.05)
     assert f4["trend_ratio"] == pytest.approx(0.7, abs=0.05)
+
+
+def test_a_defect_under_several_extra_contacts_is_judged_against_the_upper_half():
+    from labflow_maps.analyser import within_ratio
+
+    # Two or three contacts: the lowest against the others, as ever.
+    assert within_ratio(np.array([0.7, 1.0])) == pytest.approx(0.7)
+    assert within_ratio(np.array([1.1, 0.7, 1.0, math.nan])) == pytest.approx(0.7 / 1.05)
+    # Four contacts, three of them over the defect (B3 of seed 1003 with a policy's extra
+    # contact): against all the others the lowest reads 0.88x, against the upper half 0.71x.
+    values = np.array([1.571, 1.052, 0.948, 0.927])
+    assert within_ratio(values) == pytest.approx(0.927 / np.median([1.052, 1.571]))
+    assert FilmMaps().p.within_ratio > within_ratio(values)

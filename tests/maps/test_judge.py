@@ -112,13 +112,14 @@ def test_figures_count_each_kind_and_leave_uncontacted_clean_films_out():
             + [row("clean", False)] * 9 + [row("clean", True)]
             + [row("clean", True, counted=0, rmse=None, contacts=0)]
             + [row("minor", True, contacts=5)])
-    out = figures(rows, {"films": 16, "planned": 52, "per_hour": 130.0})
+    out = figures(rows, {"films": 16, "planned": 52, "extra_contacts": 4, "per_hour": 130.0}, 3)
     assert out["defect_films"] == 4 and out["defect_flagged_rate"] == 0.75
     assert out["clean_films"] == 10 and out["clean_flagged_rate"] == 0.1
     assert out["minor_defect_films"] == 1 and out["minor_flagged_rate"] == 1.0
     assert out["map_rmse_median"] == pytest.approx(0.1)
     assert out["contacts_per_film"] == pytest.approx(47 / 16, abs=1e-3)
     assert out["planned_per_film"] == pytest.approx(52 / 16, abs=1e-3)
+    assert out["extra_contacts"] == 4 and out["extra_over_k"] == pytest.approx(4 / 48, abs=1e-4)
 
 
 def test_the_adaptive_arm_differs_from_the_fixed_arm_only_in_the_measure_stage(tmp_path):
@@ -173,3 +174,27 @@ def test_registered_poses_are_taken_back_onto_the_slide_as_imaged():
     again = back["0"].pose(on_bed)
     assert again.x == pytest.approx(imaged.x) and again.y == pytest.approx(imaged.y)
     assert again.theta_deg == pytest.approx(imaged.theta_deg)
+
+
+def test_kept_runs_are_judged_again_without_running(small_run, tmp_path, capsys):
+    import argparse
+    import json
+    import shutil
+
+    from labflow_maps.bench import MapsBench
+
+    run_dir, _ = small_run
+    recipe = Path(__file__).resolve().parents[2] / "recipes" / "photoconductivity-campaign.yaml"
+    arm_recipe(recipe, "fixed", 2, 3000, tmp_path / "kept" / "fixed", {})
+    shutil.copytree(run_dir, tmp_path / "kept" / "fixed" / "run",
+                    ignore=shutil.ignore_patterns("report"))
+    args = argparse.Namespace(pipeline=True, judge=str(tmp_path / "kept"), slides=None,
+                              seed=None, arm="both", policy="disagreement", max_extra=3,
+                              recipe=None, json=str(tmp_path / "maps.json"), keep=None)
+    assert MapsBench().run(args) == 0
+    figures_ = json.loads((tmp_path / "maps.json").read_text())
+    assert list(figures_) == ["fixed"]
+    assert figures_["fixed"]["seeds"] == [3000, 3001]
+    assert figures_["fixed"]["films"] == len(judge_run(run_dir, {}))
+    assert "judged again from" in capsys.readouterr().out
+    assert (tmp_path / "kept" / "fixed" / "films.json").is_file()

@@ -38,6 +38,9 @@ class MapsBench:
                             "recipes/photoconductivity-campaign.yaml)")
         parser.add_argument("--json", help="write the figures here (--pipeline)")
         parser.add_argument("--keep", help="keep the runs in this new folder (--pipeline)")
+        parser.add_argument("--judge", metavar="DIR",
+                            help="judge the runs an earlier --keep kept in DIR again, with "
+                            "today's analyser, instead of running (--pipeline)")
 
     def run(self, args: argparse.Namespace) -> int:
         if getattr(args, "pipeline", False):

@@ -36,7 +36,7 @@ RECIPE = Path(__file__).resolve().parents[3] / "recipes" / "photoconductivity-ca
 ARMS = ("fixed", "adaptive")
 KEYS = ("defect_films", "defect_flagged_rate", "clean_films", "clean_flagged_rate",
         "minor_defect_films", "minor_flagged_rate", "map_rmse_median", "films",
-        "contacts_per_film", "planned_per_film", "per_hour")
+        "contacts_per_film", "planned_per_film", "extra_contacts", "extra_over_k", "per_hour")
 ROWS = [  # table label, key
     ("defect films (truth: defect >= 10 % of the film)", "defect_films"),
     ("  flagged", "defect_flagged_rate"),
@@ -48,6 +48,8 @@ ROWS = [  # table label, key
     ("films", "films"),
     ("contacts measured per film", "contacts_per_film"),
     ("contacts planned per film", "planned_per_film"),
+    ("extra contacts (adaptive)", "extra_contacts"),
+    ("  over k x films", "extra_over_k"),
     ("measurements per hour (simulated)", "per_hour"),
 ]
 
@@ -155,8 +157,10 @@ def _rate(hits: int, n: int) -> float | None:
     return round(hits / n, 4) if n else None
 
 
-def figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any]) -> dict[str, Any]:
-    """One arm's figures (the ``KEYS``) from its judged films and its run's summary."""
+def figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], k: int | None = None
+            ) -> dict[str, Any]:
+    """One arm's figures (the ``KEYS``) from its judged films, its run's summary and the
+    recipe's contacts per film ``k``."""
     def kind(name: str, counted: bool = False) -> list[Mapping[str, Any]]:
         return [r for r in rows if r["kind"] == name and (r["counted"] > 0 or not counted)]
 
@@ -174,6 +178,10 @@ def figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any]) -> di
         "films": films,
         "contacts_per_film": round(sum(r["contacts"] for r in rows) / films, 3) if films else None,
         "planned_per_film": round(float(summary.get("planned", 0)) / films, 3) if films else None,
+        "extra_contacts": int(summary.get("extra_contacts") or 0),
+        # Extra contacts asked for over the slide, as a share of k per film (target <= 0.25).
+        "extra_over_k": (round(int(summary.get("extra_contacts") or 0) / (k * films), 4)
+                         if k and films else None),
         "per_hour": summary.get("per_hour"),
     }
 
@@ -186,8 +194,29 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
+def arm_figures(arm_dir: Path, arm: str, params: Mapping[str, Any], k: int | None
+                ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """One finished arm's figures (with its slide seeds and adaptive params, read back from
+    the recipe it ran) and its judged films, from ``arm_dir`` (``<arm>.yaml``, ``run/``)."""
+    try:
+        doc = yaml.safe_load((arm_dir / f"{arm}.yaml").read_text())
+        summary = json.loads((arm_dir / "run" / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{arm_dir}: not a kept bench maps arm ({exc})") from None
+    lab = next(d for d in doc["devices"].values() if d.get("plugin") == "sim-lab")
+    capture = next(s for s in doc["pipeline"] if s.get("stage") == "capture")
+    seed, count = int(lab["params"]["seed"]), int((capture.get("params") or {}).get("count", 1))
+    measure = next(s for s in doc["pipeline"] if s.get("stage") == "measure")
+    adaptive = (measure.get("params") or {}).get("adaptive")
+    rows = judge_run(arm_dir / "run", params)
+    column = {**figures(rows, summary, k), "k": k, "seeds": list(range(seed, seed + count)),
+              **({"adaptive": adaptive} if adaptive else {})}
+    return column, rows
+
+
 def run(args: argparse.Namespace) -> int:
-    """``labflow bench maps --pipeline``: both arms' table, and ``--json``."""
+    """``labflow bench maps --pipeline``: both arms' table, and ``--json``. With ``--judge
+    DIR``, the arms kept there by an earlier ``--keep`` are judged again, not run."""
     from labflow.tables import format_table
 
     if not 1 <= args.slides <= 29:
@@ -199,37 +228,43 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{recipe}: no such recipe")
     if args.json and not Path(args.json).resolve().parent.is_dir():
         raise UsageError(f"{args.json}: its folder does not exist")
-    keep = Path(args.keep) if args.keep else None
-    if keep is not None and keep.exists():
+    judge = Path(args.judge) if getattr(args, "judge", None) else None
+    keep = judge or (Path(args.keep) if args.keep else None)
+    if judge is None and keep is not None and keep.exists():
         raise UsageError(f"{keep} exists already: keep each bench run in a new folder")
     doc = yaml.safe_load(recipe.read_text())
     params, k = analysis_params(doc), contacts_per_film_asked(doc)
     arms = ARMS if args.arm == "both" else (args.arm,)
+    if judge is not None:
+        arms = tuple(a for a in arms if (judge / a / "run").is_dir())
+        if not arms:
+            raise UsageError(f"{judge}: no arm kept here (no fixed/run or adaptive/run)")
     adaptive = {"policy": args.policy, "max_extra": args.max_extra}
-    seeds = list(range(args.seed, args.seed + args.slides))
     columns: dict[str, dict[str, Any]] = {}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = keep or Path(tmp)
         for arm in arms:
-            path = arm_recipe(recipe, arm, args.slides, args.seed, out / arm, adaptive)
-            summary = run_arm(path, out / arm / "run")
-            rows = judge_run(out / arm / "run", params)
-            columns[arm] = {**figures(rows, summary), "k": k, "seeds": seeds,
-                            **({"adaptive": adaptive} if arm == "adaptive" else {})}
+            if judge is None:
+                path = arm_recipe(recipe, arm, args.slides, args.seed, out / arm, adaptive)
+                run_arm(path, out / arm / "run")
+            columns[arm], rows = arm_figures(out / arm, arm, params, k)
             if keep is not None:
                 (out / arm / "films.json").write_text(json.dumps(rows, indent=1) + "\n")
     wall = time.perf_counter() - t0
-    print(f"{recipe.name}, {args.slides} slide(s) (seeds {seeds[0]}..{seeds[-1]}), k = {k}"
-          + (f", adaptive: {args.policy}, max_extra {args.max_extra}" if "adaptive" in arms
-             else "") + f"; {wall:.0f} s of wall time")
+    seeds = columns[arms[0]]["seeds"]
+    policy = next((c["adaptive"] for c in columns.values() if "adaptive" in c), None)
+    print(f"{recipe.name}, {len(seeds)} slide(s) (seeds {seeds[0]}..{seeds[-1]}), k = {k}"
+          + (f", adaptive: {policy['policy']}, max_extra {policy.get('max_extra', 3)}"
+             if policy else "")
+          + (f"; judged again from {judge}" if judge else "") + f"; {wall:.0f} s of wall time")
     print(format_table(("", *arms), [(label, *(_cell(columns[a][key]) for a in arms))
                                      for label, key in ROWS]))
     if "fixed" in columns and "adaptive" in columns:
         off, on = columns["fixed"]["map_rmse_median"], columns["adaptive"]["map_rmse_median"]
         if off and on is not None:
             print(f"map error, adaptive / fixed: {on / off:.3f}")
-    if keep is not None:
+    if keep is not None and judge is None:
         print(f"runs, truth and judged films (films.json) kept in {keep}")
     if args.json:
         try:

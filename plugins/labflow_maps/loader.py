@@ -104,7 +104,7 @@ def imaged_from_bed(store: Store) -> dict[str, Any]:
     the run registered (a refused or absent registration leaves its poses as they are)."""
     from labflow_vision.registration import RigidMotion
 
-    records = getattr(store, "slide_records", dict)().get("registration", {})
+    records: dict[str, Any] = store.slide_records().get("registration", {})
     return {batch: RigidMotion.from_record(r).inverse() for batch, r in records.items()
             if "refused" not in r and "center_mm" in r}
 

@@ -1,16 +1,14 @@
 """labflow_maps's benchmark, ``labflow bench maps`` (docs/benchmarks.md, docs/analysis.md).
 
 This entry holds the benchmark's name, help and arguments; its code imports only when it runs:
-``flags`` (simulated slides, spread contacts reading the truth, the flag's rates) by default,
-``pipeline`` (real simulated runs, adaptive contacts on and off, judged by ``judge``) with
-``--pipeline``.
+``modes`` picks ``flags`` (simulated slides, spread contacts reading the truth, the flag's
+rates) by default, or ``pipeline`` (real simulated runs, adaptive contacts on and off, judged
+by ``judge``) with ``--pipeline``.
 """
 
 from __future__ import annotations
 
 import argparse
-
-SAMPLED_SEED, PIPELINE_SEED = 1000, 3000  # first slides: the flag's tuning seeds; held out
 
 
 class MapsBench:
@@ -23,8 +21,8 @@ class MapsBench:
         parser.add_argument("--slides", type=int, default=None,
                             help="simulated slides of 35 films (default 20; 4 with --pipeline)")
         parser.add_argument("--seed", type=int, default=None,
-                            help=f"first slide's seed (default {SAMPLED_SEED}; held-out "
-                            f"{PIPELINE_SEED} with --pipeline)")
+                            help="first slide's seed (default 1000; held-out 3000 with "
+                            "--pipeline)")
         parser.add_argument("--k", type=int, default=3, help="contacts per film (sampled)")
         parser.add_argument("--noise", type=float, default=0.003,
                             help="relative measurement noise (lognormal sigma; sampled)")
@@ -43,16 +41,8 @@ class MapsBench:
                             "today's analyser, instead of running (--pipeline)")
 
     def run(self, args: argparse.Namespace) -> int:
-        if getattr(args, "pipeline", False):
-            from labflow_maps.bench.pipeline import run as run_pipeline
+        from labflow_maps.bench.modes import run
 
-            args.slides = 4 if args.slides is None else args.slides
-            args.seed = PIPELINE_SEED if args.seed is None else args.seed
-            return run_pipeline(args)
-        from labflow_maps.bench.flags import run
-
-        args.slides = 20 if args.slides is None else args.slides
-        args.seed = SAMPLED_SEED if args.seed is None else args.seed
         return run(args)
 
 

@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{keep} exists already: keep each bench run in a new folder")
     doc = yaml.safe_load(recipe.read_text())
     params, k = analysis_params(doc), contacts_per_film_asked(doc)
-    arms = ARMS if args.arm == "both" else (args.arm,)
+    arms: tuple[str, ...] = ARMS if args.arm == "both" else (args.arm,)
     if judge is not None:
         arms = tuple(a for a in arms if (judge / a / "run").is_dir())
         if not arms:

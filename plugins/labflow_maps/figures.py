@@ -204,6 +204,19 @@ def trend_figure(slides: Mapping[str, Mapping[str, Any]], path: Path, label: str
     return _save(fig, path)
 
 
+def curves_along(m: Measurement, x_array: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``x_array`` and the arrays of its length, in ascending x (an adaptive sweep stores its
+    points in the order it took them, coarse to fine); with ``i_dark`` and ``i_light`` also
+    their difference."""
+    x = np.asarray(m.arrays[x_array], float)
+    order = np.argsort(x, kind="stable")
+    curves = {k: np.asarray(v, float)[order] for k, v in m.arrays.items()
+              if k != x_array and np.shape(v) == x.shape}
+    if "i_dark" in curves and "i_light" in curves:
+        curves["i_light - i_dark"] = curves["i_light"] - curves["i_dark"]
+    return x[order], curves
+
+
 def iv_figure(contacts: Sequence[Measurement], path: Path, x_array: str, value_field: str,
               units: Mapping[str, str]) -> Path:
     """The stored arrays of a few contacts against ``x_array``; with ``i_dark`` and
@@ -217,11 +230,7 @@ def iv_figure(contacts: Sequence[Measurement], path: Path, x_array: str, value_f
     for ax in axes.flat[n:]:
         ax.set_axis_off()
     for ax, m in zip(axes.flat, contacts, strict=False):
-        x = np.asarray(m.arrays[x_array], float)
-        curves = {k: np.asarray(v, float) for k, v in m.arrays.items()
-                  if k != x_array and np.shape(v) == x.shape}
-        if "i_dark" in curves and "i_light" in curves:
-            curves["i_light - i_dark"] = curves["i_light"] - curves["i_dark"]
+        x, curves = curves_along(m, x_array)
         for name, y in curves.items():
             ax.plot(x, y, lw=1.2, label=name, ls="--" if " - " in name else "-")
         v = m.fields.get(value_field)

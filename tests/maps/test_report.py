@@ -140,3 +140,19 @@ def test_extra_contacts_are_drawn_in_their_own_colour(disc_film, three_contacts)
     colours = [to_hex(line.get_color()) for line in ax.lines]
     plt.close(fig)
     assert colours == ["#000000", "#000000", EXTRA_COLOUR]
+
+
+def test_iv_curves_are_drawn_in_ascending_voltage_whatever_order_they_were_taken():
+    # The adaptive sweep stores its points coarse to fine; a line through them in that order
+    # would zigzag across the plot.
+    import numpy as np
+
+    from labflow.protocols import Measurement, Pose
+    from labflow_maps.figures import curves_along
+
+    v = np.array([0.0, -40.0, 40.0, -20.0, 20.0])
+    m = Measurement("A1", 0, Pose(0, 0, 0), "measured", True,
+                    arrays={"voltage": v, "i_dark": 2 * v, "i_light": 3 * v})
+    x, curves = curves_along(m, "voltage")
+    assert list(x) == sorted(v)
+    assert list(curves["i_dark"]) == list(2 * x) and list(curves["i_light - i_dark"]) == list(x)

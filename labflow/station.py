@@ -47,7 +47,8 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
 
     The capture stage takes one frame, batch ``slide``; a simulated lab generates the slide
     that the campaign's slide number gives (seed + slide - 1, as a one-robot campaign's
-    sim-lab presents them in turn) and draws its faults from the station's own seed.
+    sim-lab presents them in turn) and is the station's own robot: its bench errors and its
+    faults come from the station's seed, so N stations are N robots.
     """
     r = loaded.recipe
     if not any(s.stage == "capture" for s in r.pipeline):
@@ -60,6 +61,7 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
         if spec.plugin == "sim-lab":
             params: dict[str, Any] = dict(spec.params)
             params["seed"] = int(params.get("seed") or 0) + slide - 1
+            params["bench_seed"] = station_seed(station)
             params["faults"] = {**params.get("faults", {}), "seed": station_seed(station)}
             spec = spec.model_copy(update={"params": params})
         devices[name] = spec

@@ -69,9 +69,10 @@ class SimConfig(BaseModel):
             return random_look(np.random.default_rng([seed, 0x100C]))
         return LOOKS[self.look]
 
-    def resolve_bench(self, seed: int) -> BenchErrors:
-        """The bench's errors, drawn for lab ``seed`` where the preset draws them."""
-        return self.bench.draw(seed)
+    def resolve_bench(self, seed: int, events_seed: int | None = None) -> BenchErrors:
+        """The bench's errors, drawn for lab ``seed`` where the preset draws them (its
+        events from ``events_seed``, else ``seed``)."""
+        return self.bench.draw(seed, events_seed)
 
 
 def load_sim_config(path: str | Path) -> SimConfig:

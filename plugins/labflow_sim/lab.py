@@ -11,7 +11,9 @@ It is also a slide handler (the ``SlideHandler`` protocol) for campaigns: ``pres
 puts a fresh slide (the next seed) under the camera at the imaging station, which holds one
 slide; ``load(batch)`` moves the presented slide onto the probe bed, taking
 ``slide_exchange_s`` of modelled time, where it lies off its imaged pose by the bench's
-exchange error. The slide the lab opens with is on the bed and under the camera already, so a
+exchange error. The bench's errors are drawn from the slide seed, or from ``bench_seed``
+where one is given: a robot of its own (a lab's station), the same errors whatever slide it
+opens with. The slide the lab opens with is on the bed and under the camera already, so a
 one-slide recipe never calls either (it is imaged where it is probed); a campaign's load of it
 takes no time but is an exchange all the same. Each presented slide's truth is written to
 ``<truth>/slides/<batch>/``.
@@ -50,7 +52,7 @@ from labflow_sim.head import ProbeHead
 from labflow_sim.keithley import KeithleySim
 from labflow_sim.leds import LedBoard
 from labflow_sim.marlin import MarlinSim
-from labflow_sim.realism import Exchange
+from labflow_sim.realism import BenchErrors, Exchange
 from labflow_sim.truth import ContactsFile, TruthLog, contact_line, dump_truth
 from labflow_sim.wire import PtyPort
 
@@ -95,8 +97,10 @@ class SimLab:
 
     def __init__(self, config: SimConfig | None = None, truth_dir: str | Path | None = None,
                  truth_maps: bool = True, truth_camera: bool = False,
-                 in_process: bool = True, slide_exchange_s: float = 30.0) -> None:
+                 in_process: bool = True, slide_exchange_s: float = 30.0,
+                 bench_seed: int | None = None) -> None:
         self.config = config or SimConfig()
+        self.bench_seed = bench_seed  # None: the bench is the slide seed's (one lab, one seed)
         self.slide_exchange_s = slide_exchange_s
         # batch -> slide at the imaging station, until it is loaded: a campaign holds at most
         # two slides (the bed's and the station's), never every slide it has seen.
@@ -135,7 +139,7 @@ class SimLab:
                                 self.camera if self.truth_camera else None, self.truth_maps)
         self.truth = TruthLog(truth_dir / "events.jsonl")
         self.slide.log = self.truth
-        self.bench = cfg.resolve_bench(seed)
+        self.bench = self._resolve_bench(seed)
         self._exchanges: list[dict] = []
         self._write_bench(truth_dir)
         self.contacts = ContactsFile(truth_dir / "contacts.jsonl")
@@ -254,6 +258,14 @@ class SimLab:
 
     # -- the bench's truth --
 
+    def _resolve_bench(self, seed: int) -> BenchErrors:
+        """The bench: the slide seed's, or robot ``bench_seed``'s errors with events of its
+        own for this slide (so a station's robot keeps its errors from slide to slide)."""
+        if self.bench_seed is None:
+            return self.config.resolve_bench(seed)
+        events = int(np.random.SeedSequence([self.bench_seed, seed]).generate_state(1)[0])
+        return self.config.resolve_bench(self.bench_seed, events)
+
     def _exchange(self, slide: Any) -> Exchange:
         """Where the next exchange puts ``slide`` on the bed, against where it was imaged."""
         dx, dy, rot = self.bench.exchange_pose(len(self._exchanges))
@@ -261,7 +273,8 @@ class SimLab:
         return Exchange(dx, dy, rot, (0.5 * (g[0] + g[2]), 0.5 * (g[1] + g[3])))
 
     def _write_bench(self, truth_dir: Path) -> None:
-        doc = {"seed": self.bench.seed, "errors": self.bench.summary(),
+        doc = {"seed": self.bench.seed, "bench_seed": self.bench_seed,
+               "errors": self.bench.summary(),
                "exchanges": self._exchanges}
         (truth_dir / "bench.json").write_text(json.dumps(doc, indent=1))
 
@@ -394,6 +407,8 @@ LabParams = create_model(
     truth_maps=(bool, Field(True, description="write maps.npz (about 2 s)")),
     truth_camera=(bool, Field(False, description="write camera.json and labels.png")),
     slide_exchange_s=(float, Field(30.0, ge=0, description="modelled time to exchange slides")),
+    bench_seed=(int | None, Field(None, ge=0, description="the robot's own seed: its bench "
+                                  "errors (default: the slide seed's)")),
     **_SECTIONS,
 )
 
@@ -414,10 +429,10 @@ def lab_config(config: str | None = None, seed: int | None = None,
 
 def make_lab(config: str | None = None, seed: int | None = None, truth_dir: str | None = None,
              truth_maps: bool = True, truth_camera: bool = False, slide_exchange_s: float = 30.0,
-             **sections: Any) -> SimLab:
+             bench_seed: int | None = None, **sections: Any) -> SimLab:
     """The ``sim-lab`` device: the whole simulated lab, opened in-process by the run."""
     return SimLab(lab_config(config, seed, **sections), truth_dir, truth_maps, truth_camera,
-                  slide_exchange_s=slide_exchange_s)
+                  slide_exchange_s=slide_exchange_s, bench_seed=bench_seed)
 
 
 make_lab.Params = LabParams  # type: ignore[attr-defined]

@@ -93,8 +93,9 @@ class BenchConfig(BaseModel):
         # ``bench: ideal`` is the preset's name alone.
         return {"anyOf": [{"enum": ["realistic", "ideal"]}, handler(core_schema)]}
 
-    def draw(self, seed: int) -> BenchErrors:
-        """The bench of lab ``seed``: overrides as given, the rest from the preset."""
+    def draw(self, seed: int, events_seed: int | None = None) -> BenchErrors:
+        """The bench of lab ``seed``: overrides as given, the rest from the preset; its
+        random events (exchanges, contacts, marks) from ``events_seed``, else ``seed``."""
         rng = np.random.default_rng([seed, 0xBE7C])
         values = {}
         for name, (lo, hi, fixed, _) in TABLE.items():
@@ -104,7 +105,7 @@ class BenchConfig(BaseModel):
             given = getattr(self, name)
             values[name] = given if given is not None else (
                 drawn if self.preset == "realistic" else 0.0)
-        return BenchErrors(**values, seed=seed)
+        return BenchErrors(**values, seed=seed if events_seed is None else events_seed)
 
 
 assert set(TABLE) == set(BenchConfig.model_fields) - {"preset"}
@@ -129,7 +130,7 @@ class BenchErrors:
     contact_median_ohm: float
     poor_contact_rate: float
     led_loss_pct_per_h: float
-    seed: int = 0
+    seed: int = 0  # the random stream of its events: exchanges, contacts, the marks
 
     def summary(self) -> dict:
         """``bench.json``'s errors, named as in the table (units in the names)."""

@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import tempfile
 from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from urllib.parse import quote
 
@@ -98,6 +99,10 @@ class PostgresServer:
         return self.url(name)
 
 
+class Unavailable(Exception):
+    """No throwaway server can start here; the message says why (a test skips with it)."""
+
+
 def _server_user() -> str | None:
     """None to run the server as ourselves; 'postgres' as root (initdb refuses root)."""
     if os.geteuid() != 0:
@@ -105,22 +110,23 @@ def _server_user() -> str | None:
     try:
         pwd.getpwnam("postgres")
     except KeyError:
-        pytest.skip("running as root, and there is no 'postgres' user to run a test server as")
+        raise Unavailable("running as root, and there is no 'postgres' user to run a test "
+                          "server as") from None
     return "postgres"
 
 
-@pytest.fixture(scope="session")
-def postgresql() -> Iterator[PostgresServer]:
-    """A throwaway PostgreSQL server for the whole test session (started once, then stopped).
-
-    ``.url(database)`` / ``.env()`` reach it; ``.new_database()`` makes an empty database.
-    Skips, saying why, where the server binaries or psycopg are not installed.
-    """
-    pytest.importorskip("psycopg", reason="psycopg is not installed (labflow[postgresql])")
+@contextmanager
+def throwaway_server() -> Iterator[PostgresServer]:
+    """A started throwaway server, stopped and deleted on exit (tests and benchmarks);
+    :class:`Unavailable` where psycopg or the server binaries are missing."""
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        raise Unavailable("psycopg is not installed (labflow[postgresql])") from None
     bindir = find_bindir()
     if bindir is None:
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found in "
-                    "/usr/lib/postgresql/*/bin or on PATH; apt-get install postgresql")
+        raise Unavailable("PostgreSQL server binaries (initdb, pg_ctl) not found in "
+                          "/usr/lib/postgresql/*/bin or on PATH; apt-get install postgresql")
     user = _server_user()
     root = Path(tempfile.mkdtemp(prefix="labflow-pg-"))
     server = PostgresServer(bindir, root, user)
@@ -132,3 +138,18 @@ def postgresql() -> Iterator[PostgresServer]:
             server.stop()
         finally:
             shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgresql() -> Iterator[PostgresServer]:
+    """A throwaway PostgreSQL server for the whole test session (started once, then stopped).
+
+    ``.url(database)`` / ``.env()`` reach it; ``.new_database()`` makes an empty database.
+    Skips, saying why, where the server binaries or psycopg are not installed.
+    """
+    with ExitStack() as stack:
+        try:
+            server = stack.enter_context(throwaway_server())
+        except Unavailable as exc:
+            pytest.skip(str(exc))
+        yield server

@@ -104,8 +104,10 @@ class Queue:
         states = dict(self._tx_rows(
             f"SELECT state, COUNT(*) FROM {SCHEMA}.slides WHERE campaign = %s GROUP BY state",
             (campaign,)))
+        sim_s = self._station_sim_s(campaign)
         stations = {
-            name: {"slides_done": int(done), "last_heartbeat": beat.isoformat()}
+            name: {"slides_done": int(done), "last_heartbeat": beat.isoformat(),
+                   "sim_s": round(sim_s.get(name, 0.0), 3)}
             for name, done, beat in self._tx_rows(
                 f"SELECT name, slides_done, heartbeat FROM {SCHEMA}.stations "
                 "WHERE campaign = %s ORDER BY name", (campaign,))
@@ -118,12 +120,27 @@ class Queue:
         }
 
     def _measurements(self, campaign: int) -> int:
-        from labflow.storage.postgresql import schema_name
-
-        table = f'"{schema_name(run_name(campaign))}".measurements'
-        if self._tx_rows("SELECT to_regclass(%s)", (table,))[0][0] is None:
+        table = self._run_table(campaign, "measurements")
+        if table is None:
             return 0  # no station has committed anything yet
         return int(self._tx_rows(f"SELECT COUNT(*) FROM {table}", ())[0][0])
+
+    def _station_sim_s(self, campaign: int) -> dict[str, float]:
+        """Each station's simulated time on the campaign: its store sessions' ``sim_s``
+        summed (a robot runs its slides one after another, so this is its busy time)."""
+        table = self._run_table(campaign, "sessions")
+        if table is None:
+            return {}
+        return {station: float(total) for station, total in self._tx_rows(
+            f"SELECT q.station, SUM(s.sim_s) FROM {SCHEMA}.sessions q JOIN {table} s "
+            "ON s.id = q.session WHERE q.campaign = %s GROUP BY q.station", (campaign,))}
+
+    def _run_table(self, campaign: int, name: str) -> str | None:
+        """A table of the campaign's store run, or None before its first session."""
+        from labflow.storage.postgresql import schema_name
+
+        table = f'"{schema_name(run_name(campaign))}".{name}'
+        return table if self._tx_rows("SELECT to_regclass(%s)", (table,))[0][0] else None
 
     # --- stations ---------------------------------------------------------------------------
 

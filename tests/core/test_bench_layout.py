@@ -21,7 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 PLUGINS = ROOT / "plugins"
 BENCHMARKS = {"engine", "measure", "campaign", "maps", "placement", "planners", "poses", "sim",
-              "sim-wire", "vision"}
+              "sim-wire", "stations", "vision"}
 
 
 def _modules() -> Iterator[tuple[str, Path]]:

@@ -108,3 +108,27 @@ def test_the_cli_submits_a_campaign_and_prints_its_status(url):
     err = missing.stderr.strip()
     assert missing.returncode == 1 and len(err.splitlines()) == 1, err
     assert f"campaign {cid + 1} does not exist" in err and PASSWORD not in err, err
+
+
+def test_the_lab_commands_say_in_one_line_what_is_wrong_and_never_the_password(
+        url, postgresql, tmp_path):
+    recipe = str(ROOT / "recipes" / "photoconductivity-campaign.yaml")
+    cid = int(labflow("campaign", "submit", recipe, "--db", url).stdout)
+    wrong = postgresql.url(password="not-the-Secret-42")
+    away = f"postgresql://labflow:hunter2-xyz@/postgres?host={tmp_path}"  # no server there
+    cases = [
+        (("station", recipe, "--db", wrong), "password authentication failed"),
+        (("campaign", "submit", recipe, "--db", wrong), "password authentication failed"),
+        (("campaign", "status", "--db", away), "No such file"),
+        (("export", "--db", away, "--campaign", str(cid), "--out", str(tmp_path / "x.csv")),
+         "No such file"),
+        (("station", recipe, "--db", url, "--campaign", str(cid + 1)),
+         f"campaign {cid + 1} does not exist"),
+    ]
+    for args, why in cases:
+        done = labflow(*args)
+        err = done.stderr.strip()
+        assert done.returncode == 1 and len(err.splitlines()) == 1, (args[0], err)
+        assert why in err, err
+        for secret in (PASSWORD, "not-the-Secret-42", "hunter2-xyz"):
+            assert secret not in err + done.stdout, err

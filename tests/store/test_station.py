@@ -108,6 +108,11 @@ def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
     queue.close()
     assert status["slides"] == {"pending": 0, "claimed": 0, "done": 3}
     assert sum(s["slides_done"] for s in status["stations"].values()) == 3
+    # Each station's simulated time is its sessions' (one a slide), summed from the store.
+    sessions = rows(url, cid, "SELECT sim_s FROM sessions")
+    assert len(sessions) == 3 and all(s > 0 for s, in sessions)
+    assert sum(s["sim_s"] for s in status["stations"].values()) == pytest.approx(
+        sum(s for s, in sessions), abs=0.01)
     every_planned_pose_once(url, cid, 3)
     assert status["measurements"] == len(rows(url, cid, "SELECT id FROM measurements"))
     exported = export(url, cid, tmp_path / "campaign.csv")

@@ -1,11 +1,12 @@
-"""labflow_fourpoint's benchmarks, ``labflow bench measure``, ``campaign`` and ``placement``
-(docs/benchmarks.md), and the code only they and the tests use.
+"""labflow_fourpoint's benchmarks, ``labflow bench measure``, ``campaign``, ``placement`` and
+``stations`` (docs/benchmarks.md), and the code only they and the tests use.
 
 This entry holds each benchmark's name, help and arguments; the timed code imports only when
 a benchmark runs: ``measure`` and ``campaign`` (the two tables), ``throughput`` (the paper's
 procedure against labflow's under the timing model), ``soak`` (SIGKILL and ``--resume``),
 ``simrecipe`` (the hand-placed-poses recipe on the simulated lab), ``placement`` (where
-contacts really land, ideal bench against realistic, scored against the simulator's truth).
+contacts really land, ideal bench against realistic, scored against the simulator's truth),
+``stations`` (a campaign on 1 station and on N sharing one PostgreSQL queue).
 """
 
 from __future__ import annotations
@@ -74,7 +75,28 @@ class PlacementBench:
         return run(args)
 
 
-def benchmarks() -> dict[str, MeasureBench | CampaignBench | PlacementBench]:
+class StationsBench:
+    help = "a lab's campaign on 1 station and on N (PostgreSQL queue), in simulated time"
+
+    def configure(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--stations", type=int, default=4, help="stations side by side")
+        parser.add_argument("--slides", type=int, default=12, help="slides in the campaign")
+        parser.add_argument("--rows", type=int, default=1, help="film rows per slide")
+        parser.add_argument("--cols", type=int, default=3, help="film columns per slide")
+        parser.add_argument("--k", type=int, default=1, help="poses per film")
+        parser.add_argument("--time-scale", type=float, default=1e6,
+                            help="simulated seconds per wall second")
+        parser.add_argument("--db", metavar="URL", help="a PostgreSQL database to use "
+                            "(default: a throwaway server, initdb + pg_ctl, as the tests)")
+        parser.add_argument("--json", metavar="FILE", help="also write both columns here")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from labflow_fourpoint.bench.stations import run
+
+        return run(args)
+
+
+def benchmarks() -> dict[str, MeasureBench | CampaignBench | PlacementBench | StationsBench]:
     """Name -> benchmark, for ``labflow_register_benchmarks``."""
     return {"measure": MeasureBench(), "campaign": CampaignBench(),
-            "placement": PlacementBench()}
+            "placement": PlacementBench(), "stations": StationsBench()}

@@ -20,7 +20,6 @@ import threading
 import time
 import zlib
 from collections.abc import Callable
-from contextlib import AsyncExitStack
 from pathlib import Path
 from typing import Any
 
@@ -114,14 +113,12 @@ class StationEngine(Engine):
         super().__init__(*args, **kwargs)
         self.on_session, self.lease = on_session, lease
 
-    async def _start(self, stack: AsyncExitStack) -> None:
-        assert self.store.session is not None  # begun before the devices open
-        self.on_session(self.store.session)
+    def session_begun(self, session: int) -> None:
+        self.on_session(session)
         loop = asyncio.get_running_loop()
         self.lease.on_lost = lambda: loop.call_soon_threadsafe(self.stop_now)
         if self.lease.lost:
             self.stop_now()
-        await super()._start(stack)
 
 
 def lease_seconds() -> float:

@@ -238,6 +238,11 @@ class Engine:
             factory = self.graph.registry.get("analyser", spec.plugin)
             self.analysis.analysers[f"{spec.plugin}#{i}"] = instantiate(factory, spec.params)
 
+    def session_begun(self, session: int) -> None:
+        """A subclass's hook: the store session ``session`` has begun, on the running loop,
+        and nothing is open yet (a lab's station records which session it runs). A raise
+        fails the run before any device opens; ``stop_now`` stops it there."""
+
     async def _start(self, stack: AsyncExitStack) -> None:
         self.info = RunInfo(
             self.run_dir,
@@ -262,12 +267,13 @@ class Engine:
         wall0 = time.monotonic()
         sim0 = self.clock.now()
         self._open_store()
-        self.store.begin_session()
+        session = self.store.begin_session()
         self.control.start()
         outcome: State = State.FINISHED
         error: str | None = None
         async with AsyncExitStack() as stack:
             try:
+                self.session_begun(session)
                 await self._start(stack)
                 sink_task = asyncio.create_task(self.hub.serve())
                 self.progress.start()

@@ -28,13 +28,16 @@ ROWS = ("SELECT m.id, m.batch, m.film, m.idx, m.x, m.y, m.yaw, m.status, m.valid
         "ORDER BY a.name) FROM arrays a WHERE a.measurement = m.id) FROM measurements m")
 
 
-def _rows(url: str, cid: int) -> set[tuple]:
+def _query(url: str, cid: int, sql: str) -> list[tuple]:
+    """``sql`` on the campaign's store run; no rows before a station has made its tables."""
     try:
-        return set(lab.run_rows(url, cid, ROWS))
-    except Exception as exc:  # before the first station made the run's tables
-        if "does not exist" in str(exc):
-            return set()
-        raise
+        return lab.run_rows(url, cid, sql)
+    except psycopg.errors.UndefinedTable:
+        return []
+
+
+def _rows(url: str, cid: int) -> set[tuple]:
+    return set(_query(url, cid, ROWS))
 
 
 def _held(conn, cid: int, station: str) -> set[tuple[int, int]]:
@@ -45,14 +48,9 @@ def _held(conn, cid: int, station: str) -> set[tuple[int, int]]:
 
 def _progress(url: str, cid: int, slide: int) -> tuple[int, int]:
     """(measured, planned) poses of ``slide`` so far."""
-    try:
-        return tuple(lab.run_rows(url, cid, "SELECT (SELECT COUNT(*) FROM measurements WHERE "
-                                  f"batch = '{slide}'), (SELECT COUNT(*) FROM targets WHERE "
-                                  f"batch = '{slide}' AND status = 'planned')")[0])
-    except Exception as exc:  # before the first station made the run's tables
-        if "does not exist" in str(exc):
-            return 0, 0
-        raise
+    got = _query(url, cid, f"SELECT (SELECT COUNT(*) FROM measurements WHERE batch = '{slide}'),"
+                 f" (SELECT COUNT(*) FROM targets WHERE batch = '{slide}' AND status = 'planned')")
+    return (int(got[0][0]), int(got[0][1])) if got else (0, 0)
 
 
 def test_four_stations_killed_ten_times_finish_the_campaign_with_every_pose_once(

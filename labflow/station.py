@@ -20,7 +20,6 @@ import threading
 import time
 import zlib
 from collections.abc import Callable
-from contextlib import AsyncExitStack
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +46,8 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
 
     The capture stage takes one frame, batch ``slide``; a simulated lab generates the slide
     that the campaign's slide number gives (seed + slide - 1, as a one-robot campaign's
-    sim-lab presents them in turn) and draws its faults from the station's own seed.
+    sim-lab presents them in turn) and is the station's own robot: its bench errors and its
+    faults come from the station's seed, so N stations are N robots.
     """
     r = loaded.recipe
     if not any(s.stage == "capture" for s in r.pipeline):
@@ -60,6 +60,7 @@ def for_slide(loaded: recipes.LoadedRecipe, slide: int, station: str) -> None:
         if spec.plugin == "sim-lab":
             params: dict[str, Any] = dict(spec.params)
             params["seed"] = int(params.get("seed") or 0) + slide - 1
+            params["bench_seed"] = station_seed(station)
             params["faults"] = {**params.get("faults", {}), "seed": station_seed(station)}
             spec = spec.model_copy(update={"params": params})
         devices[name] = spec
@@ -112,14 +113,12 @@ class StationEngine(Engine):
         super().__init__(*args, **kwargs)
         self.on_session, self.lease = on_session, lease
 
-    async def _start(self, stack: AsyncExitStack) -> None:
-        assert self.store.session is not None  # begun before the devices open
-        self.on_session(self.store.session)
+    def session_begun(self, session: int) -> None:
+        self.on_session(session)
         loop = asyncio.get_running_loop()
         self.lease.on_lost = lambda: loop.call_soon_threadsafe(self.stop_now)
         if self.lease.lost:
             self.stop_now()
-        await super()._start(stack)
 
 
 def lease_seconds() -> float:

@@ -28,6 +28,7 @@ SweepMode = Literal["point", "buffered"]
 # Per reading, on top of integration and source delay: A/D and transfer overhead.
 READING_OVERHEAD_S = 0.002
 AUTOZERO_FACTOR = 2  # autozero (on after *RST) adds a reference conversion to each one
+READING_TRANSFER_S = 0.005  # per reading coming back in a buffer's answer (for timeouts)
 
 
 class KeithleyParams(BaseModel):
@@ -75,6 +76,7 @@ class Keithley2400:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keithley")
         self._rm: Any = None
         self._inst: Any = None
+        self._traced = 0  # readings a started sweep left in the trace buffer
 
     # -- plumbing --
 
@@ -257,6 +259,35 @@ class Keithley2400:
         finally:
             for line in scpi.end_sweep_lines():
                 self._write(line)
+        return scpi.parse_readings(text, expected=points)
+
+    async def start_iv(self, voltages: Sequence[float]) -> None:
+        """A buffered sweep run to its last reading, its readings left in the instrument's
+        trace buffer for :meth:`fetch_iv`: the host can act (switch the LEDs, lift) while they
+        come back over the bus. One message, one round trip; the output stays on at the
+        sweep's start, the bias, as after :meth:`iv`."""
+        steps = scpi.linear_steps([float(x) for x in voltages])
+        if steps is None or not all(np.isfinite(voltages)):
+            raise ValueError("a buffered sweep needs two or more evenly spaced voltages")
+        await self._call(self._start_trace, *steps)
+
+    def _start_trace(self, start: float, stop: float, points: int) -> None:
+        message = scpi.trace_sweep_message(start, stop, points, self.output_on)
+        self.level_v = max(start, stop, key=abs)  # until it answers: assume the worst
+        self.output_on = True
+        self._query(message, points * self._reading_s())
+        self.level_v = start
+        self._traced = points
+
+    async def fetch_iv(self) -> Readings:
+        """The readings of the last :meth:`start_iv` (once: the buffer is read out)."""
+        return await self._call(self._fetch_trace)
+
+    def _fetch_trace(self) -> Readings:
+        points, self._traced = self._traced, 0
+        if not points:
+            raise InstrumentError("no started sweep to fetch")
+        text = self._query(scpi.fetch_trace_message(), points * READING_TRANSFER_S)
         return scpi.parse_readings(text, expected=points)
 
     async def measure_current(self, level: float) -> float:

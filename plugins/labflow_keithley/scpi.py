@@ -72,6 +72,23 @@ def sweep_lines(start: float, stop: float, points: int) -> list[str]:
     ]
 
 
+def trace_sweep_message(start: float, stop: float, points: int, output_on: bool) -> str:
+    """One message: the staircase at the bias ``start``, its readings kept in the trace
+    buffer, run to its end (``*OPC?`` answers once the last reading is taken), then fixed mode
+    again. The readings stay in the buffer for :func:`fetch_trace_message`, so the host is free
+    between the last reading and the transfer (a buffered sweep's "trigger model")."""
+    return ";".join([
+        f":SOUR:VOLT {start:g}", *sweep_lines(start, stop, points),
+        ":TRAC:CLE", f":TRAC:POIN {points:d}", ":TRAC:FEED SENS", ":TRAC:FEED:CONT NEXT",
+        *([] if output_on else [":OUTP ON"]), ":INIT", "*OPC?", *end_sweep_lines(),
+    ])
+
+
+def fetch_trace_message() -> str:
+    """The trace buffer's readings, as ``:READ?`` gives them."""
+    return ":TRAC:DATA?"
+
+
 def end_sweep_lines() -> list[str]:
     """Back to fixed mode after a sweep; the output already sits at the bias level."""
     return [":SOUR:VOLT:MODE FIX", ":TRIG:COUN 1"]

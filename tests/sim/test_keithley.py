@@ -289,3 +289,50 @@ def test_the_drivers_burst_reads_quickly_at_one_level_and_restores_its_settings(
     assert [float(settings[0]), float(settings[1]), int(settings[2])] == [0.25, 1.0, 1]
     assert settings[3].strip() == "FIX"
     assert len(sweep.current) == 5  # a sweep after it is a sweep again
+
+
+def test_the_drivers_started_sweep_leaves_its_readings_in_the_buffer_for_later(run_lab, place):
+    """keithley2400.start_iv / fetch_iv: the staircase in one message (its round trip and the
+    readings' delays and integration, nothing sent back), then the trace buffer's readings in
+    one answer (their transfer), the same as a :READ? sweep; fixed mode again in between."""
+    from labflow_keithley.driver import Keithley2400
+
+    async def body(lab):
+        place(lab)
+        meter = Keithley2400(lab.addresses["keithley"])
+        await meter.open()
+        try:
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            await meter.start_iv(np.linspace(-40, 40, 40))
+            t1 = loop.time()
+            mode = await asyncio.to_thread(meter._inst.query, ":SOUR:VOLT:MODE?;:TRIG:COUN?")
+            t2 = loop.time()
+            traced = await meter.fetch_iv()
+            t3 = loop.time()
+            read = await meter.iv(np.linspace(-40, 40, 40))
+            one = await meter.measure_current(-40.0)
+        finally:
+            await meter.close()
+        return (t1 - t0, t3 - t2), mode, traced, read, one, lab.config.keithley
+
+    (sweep_s, fetch_s), mode, traced, read, one, config = run_lab(body)
+    reading = 0.25 + 2 / 60 + config.reading_overhead_s  # source delay, NPLC 1 with autozero
+    assert sweep_s == pytest.approx(config.round_trip_s + 40 * reading, abs=0.005)
+    assert fetch_s == pytest.approx(config.round_trip_s + 40 * config.reading_transfer_s,
+                                    abs=0.005)
+    assert mode.strip().split(";") == ["FIX", "1"]
+    np.testing.assert_allclose(traced.voltage, np.linspace(-40, 40, 40), rtol=1e-5)
+    slopes = [np.polyfit(r.voltage, r.current, 1)[0] for r in (traced, read)]
+    assert slopes[0] == pytest.approx(slopes[1], rel=0.01)  # the film's conductance, twice
+    assert np.all(traced.current[:20] < 0) and np.all(traced.current[20:] > 0)
+    assert np.isfinite(one) and one < 0  # a single reading again after it
+
+
+def test_a_started_sweep_is_fetched_once():
+    from labflow_keithley.driver import Keithley2400
+    from labflow_keithley.scpi import InstrumentError
+
+    meter = Keithley2400("TCPIP::127.0.0.1::1::SOCKET")
+    with pytest.raises(InstrumentError, match="no started sweep"):
+        meter._fetch_trace()

@@ -20,12 +20,13 @@ measured.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import inspect
 import logging
 import math
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -58,7 +59,7 @@ from labflow_fourpoint.drift import LedDrift, Reference
 log = logging.getLogger("labflow.fourpoint")
 
 PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "contact_check", "dark_sweep",
-          "led_settle", "lit_sweep", "safe", "decay_in_contact", "lift")
+          "led_settle", "lit_sweep", "safe", "lit_transfer", "decay_in_contact", "lift")
 DRIFT_FLAG = 0.02  # LED intensity off its start by more than this is flagged in the summary
 APPROACH_MM = 1.0  # a reference is approached from this far off in -X and -Y, every time
 
@@ -96,6 +97,9 @@ class FourPointParams(ContactParams):
         "verify", description="verify: trust the positioner's surface estimate and check the "
         "contact with one reading; onset: find the surface by current onset at the verify bias "
         "(a reading per step), which also keeps the estimate tracking Z drift")
+    onset_nplc: float = Field(
+        0.2, ge=0.01, le=10, description="integration of a current-onset reading, in NPLC "
+        "(taken without source delay: the bias is held while the tips come down)")
     height_map_points: int = Field(
         0, ge=0, le=25, description="touch-offs by current onset, spread over each slide's "
         "planned contacts, before its first contact (0: none)")
@@ -284,6 +288,7 @@ class FourPointProbe(ContactEffector):
 
     async def in_contact(self, film: Film, pose: Pose, contact: Contact, lap: Lap) -> Any:
         clock = clocks.get()
+        safe = False
         try:
             await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
             lap("contact_settle")
@@ -293,21 +298,54 @@ class FourPointProbe(ContactEffector):
             lap("contact_check")
             if seat.failed:
                 return Readings(None, None, seat, contact)
-            dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
-            lap("dark_sweep")
-            await self._lights_on()
+            # A meter that keeps a sweep's readings in its buffer sends them back while the
+            # LEDs settle (dark), and while the probe lifts (lit), once the contact is safe.
+            dark = await self._sweep(self._lights_on, lap, "dark_sweep")
             lap("led_settle")
             start = self._lit_now()
-            lit = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
-            lit_s = 0.5 * (start + self._lit_now())
-            lap("lit_sweep")
+            lit_end: list[float] = []
+
+            async def make_safe() -> None:
+                nonlocal safe
+                lit_end.append(self._lit_now())
+                await self._safe_contact()
+                safe = True
+                lap("safe")
+
+            lift = self.motion.lift if self.p.led_decay == "overlapped" else _nothing
+            lit = await self._sweep(lift, lap, "lit_sweep", before=make_safe)
+            lit_s = 0.5 * (start + lit_end[0])
+            lap("lit_transfer")
         finally:
-            await self._safe_contact()
-            lap("safe")
+            if not safe:
+                await self._safe_contact()
+                lap("safe")
         if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
             await self.light.wait_dark()
             lap("decay_in_contact")
         return Readings(dark, lit, seat, contact, lit_s)
+
+    async def _sweep(self, during: Callable[[], Awaitable[Any]], lap: Lap, phase: str,
+                     before: Callable[[], Awaitable[Any]] | None = None) -> Sweep:
+        """The sweep (lapped as ``phase``), then ``before()``, then ``during()``: while the
+        readings come back, where the meter leaves them in its buffer (``start_iv`` and
+        ``fetch_iv``); after them otherwise."""
+        start_iv = getattr(self.meter, "start_iv", None)
+        buffered = (self.p.sweep_mode or getattr(self.meter, "mode", "")) == "buffered"
+        if start_iv is None or not buffered:
+            sweep = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+            lap(phase)
+            if before is not None:
+                await before()
+            await during()
+            return sweep
+        await start_iv(self.voltages)
+        lap(phase)
+        if before is not None:
+            await before()
+        readings, _ = await asyncio.gather(self.meter.fetch_iv(), during())
+        return Sweep(np.asarray(readings.voltage), np.asarray(readings.current),
+                     list(readings.flags))
 
     async def _wait_dark(self) -> None:
         if hasattr(self.light, "wait_dark"):
@@ -450,6 +488,17 @@ class FourPointProbe(ContactEffector):
         if hasattr(self.meter, "measure_current"):
             return float(await self.meter.measure_current(bias))
         return float(np.asarray(await self.meter.sweep([bias]))[-1])
+
+    async def _onset_current(self) -> float:
+        """One quick reading at the verify bias, for current onset: the source holds that
+        level while the tips come down, so no source delay is needed (no level changes), and
+        a short integration (``onset_nplc``) keeps the noise far under the floor."""
+        burst = getattr(self.meter, "burst", None)
+        if burst is None:
+            return await self._current()
+        bias = float(self.p.v_start if self.p.verify_bias_V is None else self.p.verify_bias_V)
+        readings = await burst(bias, 1, self.p.onset_nplc)
+        return float(np.asarray(readings.current)[0])
 
     async def _conducts(self) -> bool:
         """One reading at the verify bias; the source is made safe again if nothing flows."""
@@ -596,7 +645,7 @@ class OnsetSensor:
         self.probe = probe
 
     async def touching(self) -> bool:
-        current = abs(await self.probe._current())
+        current = abs(await self.probe._onset_current())
         return not current <= self.probe.p.verify_floor_A
 
 
@@ -616,6 +665,10 @@ def spread_out(poses: Sequence[Pose], n: int) -> list[Pose]:
         chosen.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.hypot(*(xy - xy[chosen[-1]]).T))
     return [poses[i] for i in chosen]
+
+
+async def _nothing() -> None:
+    return None
 
 
 def _finite(value: Any) -> bool:

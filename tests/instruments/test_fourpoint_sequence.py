@@ -51,7 +51,7 @@ class Photoconductor:
         elif head == ":OUTP":
             self.output = arg == "ON"
             self.log.append(f"meter output {arg}")
-        elif head == ":READ?":
+        elif head in (":READ?", ":INIT"):
             self.log.append("meter read lit" if self.light.lit else "meter read dark")
             n = int(self.sweep[":SOUR:SWE:POIN"]) if self.mode == "SWE" else 1
             if self.mode == "SWE":
@@ -59,7 +59,15 @@ class Photoconductor:
             else:
                 vs = np.full(self.count, self.level)
             g = G_DARK + (G_PH if self.light.lit else 0.0)
-            return ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
+            readings = ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
+            if head == ":READ?":
+                return readings
+            self.trace = readings  # :INIT keeps them in the buffer, for :TRAC:DATA?
+        elif head == "*OPC?":
+            return "1"
+        elif head == ":TRAC:DATA?":
+            self.log.append("meter fetch")
+            return self.trace
         return None
 
 
@@ -128,18 +136,21 @@ def test_one_contact_in_order_and_g_ph(scripted_socket, mode):
     assert m.fields["g_dark_S"] == pytest.approx(G_DARK, rel=1e-3)
     assert len(m.arrays["voltage"]) == 40 and m.arrays["voltage"][0] == -40
     events = [e for i, e in enumerate(log) if i == 0 or e != log[i - 1]]  # points repeat
-    contact = events[: events.index("lift") + 1]
-    assert contact == [
+    # Buffered, the readings come back after the sweep: the dark ones while the LEDs go on,
+    # the lit ones while the probe lifts, once the LEDs are off and the source is safe. Each
+    # pair runs at once on two devices, so either may log first.
+    fetch = {"meter fetch"} if mode == "buffered" else set()
+    contact = events[: events.index("lift") + 1 + len(fetch)]
+    lit = contact.index("meter read lit")
+    assert contact[:lit - 1 - len(fetch)] == [
         "move 5,4",
         "touchdown",
         "meter output ON",
-        "meter read dark",
-        "light on all",
-        "meter read lit",
-        "meter output OFF",
-        "light off",
-        "lift",
+        "meter read dark",  # the contact check's burst at the bias, then the dark sweep
     ]
+    assert set(contact[lit - 1 - len(fetch):lit]) == {"light on all"} | fetch
+    assert contact[lit:lit + 3] == ["meter read lit", "meter output OFF", "light off"]
+    assert set(contact[lit + 3:]) == {"lift"} | fetch
 
 
 def test_an_off_film_pose_is_skipped_untouched(scripted_socket):

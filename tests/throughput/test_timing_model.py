@@ -58,9 +58,15 @@ def test_the_model_numbers_are_the_defaults():
 def test_sweeps_cost_their_readings_and_their_bus_time(runs):
     buffered = _steady(runs["labflow"], "dark_sweep")
     point = _steady(runs["paper"], "dark_sweep")
-    # One query round trip and the 0.2 s transfer, plus a few 2 ms setting messages.
-    ideal_buffered = 40 * READING + SIM.round_trip_s + 40 * SIM.reading_transfer_s
-    assert buffered == pytest.approx(ideal_buffered, abs=0.05)
+    # One message and its round trip; the readings stay in the trace buffer ...
+    assert buffered == pytest.approx(40 * READING + SIM.round_trip_s, abs=0.01)
+    # ... and come back (a round trip and the 0.2 s transfer) while the LEDs settle (dark)
+    # or the probe lifts (lit): the settle stays the model's, the lift is hidden.
+    fetch = SIM.round_trip_s + 40 * SIM.reading_transfer_s
+    lift = MotionModel().z_time(MarlinParams(port="x").travel_z_mm - 0.95)
+    assert _steady(runs["labflow"], "led_settle") == pytest.approx(SETTLE, abs=0.01)
+    assert _steady(runs["labflow"], "lit_transfer") == pytest.approx(max(fetch, lift),
+                                                                     abs=0.01)
     # Point by point: one round trip (and a level-setting message) per reading.
     ideal_point = 40 * (READING + SIM.round_trip_s + SIM.message_s)
     assert point == pytest.approx(ideal_point, abs=0.05)
@@ -68,12 +74,15 @@ def test_sweeps_cost_their_readings_and_their_bus_time(runs):
 
 
 def test_waits_are_the_models(runs):
+    # Lift: Z from the pressed contact to the travel height, 2 mm above the surface.
+    lift = MotionModel().z_time(MarlinParams(port="x").travel_z_mm - 0.95)
     for result in runs.values():
         assert _steady(result, "led_settle") == pytest.approx(SETTLE, abs=0.02)
         assert _steady(result, "contact_settle") == pytest.approx(0.3, abs=1e-6)
-        # Lift: Z from the pressed contact to the travel height, 2 mm above the surface.
-        lift = MotionModel().z_time(MarlinParams(port="x").travel_z_mm - 0.95)
-        assert _steady(result, "lift") == pytest.approx(lift, abs=0.01)
+    # The paper's procedure lifts after the decay; labflow's while the lit readings come
+    # back, so that nothing is left of the lift after the contact.
+    assert _steady(runs["paper"], "lift") == pytest.approx(lift, abs=0.01)
+    assert _steady(runs["labflow"], "lift") == pytest.approx(0.0, abs=1e-6)
     assert _steady(runs["paper"], "decay_in_contact") == pytest.approx(DECAY, abs=1e-6)
     # Overlapped, the decay is over by the time the next contact is made.
     assert "decay_in_contact" not in runs["labflow"].history[1]

@@ -24,7 +24,8 @@ devices:
     params: {address: "${lab.bed_camera}"}
   motion:
     plugin: marlin
-    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true, overtravel_mm: 0.02}
+    params: {port: "${lab.marlin}", surface_z_mm: 1.0, home_on_open: true, overtravel_mm: 0.02,
+             hop_mm: 0.3}
   meter:
     plugin: keithley2400
     params: {resource: "${lab.keithley}", mode: buffered}

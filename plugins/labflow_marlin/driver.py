@@ -115,6 +115,10 @@ class MarlinParams(BaseModel):
     # top, the last 0.3 mm (plus the 0.05 mm press) at 1 mm/s.
     travel_z_mm: float = Field(3.0, description="Z for XY/yaw moves, clear of the sample")
     clearance_mm: float = Field(0.3, gt=0, description="fast approach stops this far above")
+    hop_mm: float | None = Field(
+        None, gt=0, description="over a fitted surface map, lift and travel this far above the "
+        "highest surface estimate along each move instead of at travel_z_mm (None: always "
+        "travel_z_mm)")
     z_slow_mm_s: float = Field(1.0, gt=0, description="final approach speed")
     overtravel_mm: float = Field(0.05, ge=0, le=MAX_OVERTRAVEL_MM, description="press past")
     contact_retries: int = Field(2, ge=0, le=5)
@@ -189,6 +193,9 @@ class Marlin:
             points = (load_points(p.surface_points) if isinstance(p.surface_points, str)
                       else p.surface_points)
             self.surface = SurfaceMap.fit(points, p.surface_fit)
+        # Hops (hop_mm) need a surface fitted for the sample on the bed, and none being mapped.
+        self._fitted = self.surface is not None
+        self._mapping = False
         # Heights found by current onset since the last map (see ``tracking``).
         self.tracker = HeightTracker(self._base_at, p.track_length_mm, p.track_memory_s)
         self.firmware = ""
@@ -529,7 +536,7 @@ class Marlin:
         for attempt in range(2):
             try:
                 await self._ensure_homed()
-                await self._lift_to_travel()
+                await self._lift_to(self._clear_z(pose))
                 target, lag = self._compensated(cmd)
                 self._check(**target)  # the command really sent, backlash included
                 self._settled = False
@@ -557,9 +564,31 @@ class Marlin:
             await self.home()
 
     async def _lift_to_travel(self) -> None:
+        await self._lift_to(self.params.travel_z_mm)
+
+    async def _lift_to(self, z: float) -> None:
+        """Raise Z to ``z`` if it is lower (never lowers: a move keeps the height it has)."""
         c = self._require_homed()
-        if c["z"] < self.params.travel_z_mm - 1e-6:
-            await self._move({"z": self.params.travel_z_mm}, self.params.z_speed_mm_s)
+        if c["z"] < z - 1e-6:
+            await self._move({"z": z}, self.params.z_speed_mm_s)
+
+    def _clear_z(self, to: Pose | None = None) -> float:
+        """The height to lift to before moving the contact point from where it is to ``to``
+        (or before staying put): ``hop_mm`` above the highest surface estimate along the way,
+        sampled every 0.5 mm, over a fitted map; else the travel height. Never above the
+        travel height, which is what a move without a fitted map uses."""
+        travel = self.params.travel_z_mm
+        hop = self.params.hop_mm
+        if hop is None or not self._fitted or self._mapping or self._command is None:
+            return travel
+        c = self._command
+        here = self._contact_of(Pose(c["x"], c["y"], c["yaw"]))
+        end = to or here
+        steps = max(1, math.ceil(math.hypot(end.x - here.x, end.y - here.y) / 0.5))
+        highest = max(self.surface_at(here.x + k / steps * (end.x - here.x),
+                                      here.y + k / steps * (end.y - here.y))
+                      for k in range(steps + 1))
+        return min(travel, highest + hop)
 
     async def move_z(self, z: float, speed_mm_s: float | None = None) -> None:
         """Z alone. Going below the travel height needs a completed move to a checked pose."""
@@ -573,9 +602,10 @@ class Marlin:
         await self._move({"z": z}, speed, confirm=z > c["z"])
 
     async def lift(self) -> None:
-        """Raise the probe to the travel height (the safe state)."""
+        """Raise the probe clear of the sample (the safe state): to the travel height, or
+        ``hop_mm`` above the surface estimate over a fitted map."""
         if self._command is not None:
-            await self._lift_to_travel()
+            await self._lift_to(self._clear_z())
 
     # -- surface and touchdown ---------------------------------------------------------------
 
@@ -654,15 +684,20 @@ class Marlin:
         if level is not None:
             self.tracker.restart(lambda x, y: level)
         touched = []
-        for point in points:
-            pose = point if isinstance(point, Pose) else Pose(point[0], point[1], 0.0)
-            await self.move_to(pose)
-            try:
-                touched.append(await self.touch_off(sensor))
-            except MarlinError as exc:
-                if not self.homed:  # a fault, not a missed touch-off
-                    raise
-                log.warning("surface map: %s at (%.2f, %.2f): left out", exc, pose.x, pose.y)
+        self._mapping, self._fitted = True, False  # a new surface: no hops until fitted
+        try:
+            for point in points:
+                pose = point if isinstance(point, Pose) else Pose(point[0], point[1], 0.0)
+                await self.move_to(pose)
+                try:
+                    touched.append(await self.touch_off(sensor))
+                except MarlinError as exc:
+                    if not self.homed:  # a fault, not a missed touch-off
+                        raise
+                    log.warning("surface map: %s at (%.2f, %.2f): left out", exc, pose.x,
+                                pose.y)
+        finally:
+            self._mapping = False
         fit = next((k for k in (kind, "plane") if len(touched) >= MIN_POINTS[k]), None)
         try:
             surface = SurfaceMap.fit(touched, fit) if fit else None
@@ -670,6 +705,7 @@ class Marlin:
             surface = None
         if surface is not None:
             self.surface = surface
+        self._fitted = surface is not None
         # The map's own points seed the estimate; its residual, how far to trust it at first.
         spread = surface.rms_mm if surface and surface.points > MIN_POINTS[surface.kind] else None
         self.tracker.restart(self._base_at, spread)

@@ -267,6 +267,9 @@ class FourPointProbe(ContactEffector):
     async def plan_done(self, batch: str) -> None:
         """A slide's last contact is done: the next slide takes a reference of its own."""
         self.reference, self.since_reference = None, 0
+        if self._lit_since is not None:  # kept on for a re-measure this slide will not make
+            await self.light.off()
+            self._lights_out()
 
     async def visit(self, film: Film, pose: Pose, index: int) -> Measurement:
         for attempt in range(self.p.contact_retries + 1):
@@ -292,7 +295,7 @@ class FourPointProbe(ContactEffector):
         try:
             await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
             lap("contact_settle")
-            await self._wait_dark()
+            await self._dark()
             lap("dark_wait")
             contact, seat = await self._seat(contact)
             lap("contact_check")
@@ -305,10 +308,13 @@ class FourPointProbe(ContactEffector):
             start = self._lit_now()
             lit_end: list[float] = []
 
+            # A re-measure of the reference comes next: keep the LEDs on for it, risen.
+            keep_lit = self._remeasure_next() and self.p.led_decay == "overlapped"
+
             async def make_safe() -> None:
                 nonlocal safe
                 lit_end.append(self._lit_now())
-                await self._safe_contact()
+                await (self.meter.make_safe() if keep_lit else self._safe_contact())
                 safe = True
                 lap("safe")
 
@@ -346,6 +352,14 @@ class FourPointProbe(ContactEffector):
         readings, _ = await asyncio.gather(self.meter.fetch_iv(), during())
         return Sweep(np.asarray(readings.voltage), np.asarray(readings.current),
                      list(readings.flags))
+
+    async def _dark(self) -> None:
+        """LEDs off if they were kept on (for a re-measure that did not come), then what is
+        left of their decay."""
+        if self._lit_since is not None:
+            await self.light.off()
+            self._lights_out()
+        await self._wait_dark()
 
     async def _wait_dark(self) -> None:
         if hasattr(self.light, "wait_dark"):
@@ -409,6 +423,19 @@ class FourPointProbe(ContactEffector):
             await self.motion.home()
         await self.motion.move_to(near)
 
+    def _remeasure_next(self) -> bool:
+        """Whether the next contact starts with a re-measure of the reference."""
+        return (self.p.drift_reference and self.reference is not None
+                and self.since_reference + 1 >= self.p.drift_every)
+
+    def _risen(self) -> bool:
+        """The LEDs have been lit long enough for a re-measure's sweep: the board's settle
+        and ``drift_settle_s`` (a contact's lit sweep that kept them on is far longer)."""
+        if self._lit_since is None:
+            return False
+        settle = float(getattr(getattr(self.light, "p", None), "settle_s", 1.0))
+        return clocks.get().now() - self._lit_since >= settle + self.p.drift_settle_s
+
     async def _remeasure_reference(self) -> float:
         """The slide's reference again, a short lit sweep: the LEDs' intensity now (NaN when
         the re-measure could not be made or its contact is poor)."""
@@ -425,12 +452,13 @@ class FourPointProbe(ContactEffector):
                 return math.nan
             try:
                 await clocks.get().sleep(self.p.contact_settle_s)
-                await self._wait_dark()
+                await self._wait_dark()  # nothing to wait for when the LEDs were kept on
                 contact, seat = await self._seat(contact)
                 if seat.poor or seat.failed or seat.flags:
                     return math.nan
-                await self._lights_on()
-                await clocks.get().sleep(self.p.drift_settle_s)
+                if not self._risen():
+                    await self._lights_on()
+                    await clocks.get().sleep(self.p.drift_settle_s)
                 start = self._lit_now()
                 lit = await run_sweep(self.meter, voltages, self.p.sweep_mode)
                 lit_s = 0.5 * (start + self._lit_now())

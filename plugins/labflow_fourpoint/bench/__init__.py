@@ -14,13 +14,24 @@ import argparse
 
 
 class MeasureBench:
-    help = "time per contact: point-by-point vs buffered sweeps, by phase (simulated lab)"
+    help = ("time per contact: point-by-point vs buffered sweeps, by phase; or a whole "
+            "recipe's overhead per contact by phase (simulated lab)")
 
     def configure(self, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--contacts", type=int, default=8, help="contacts per mode (2-14)")
         parser.add_argument("--seed", type=int, default=0, help="simulated slide")
+        parser.add_argument("--recipe", metavar="FILE",
+                            help="instead: run this simulated recipe whole and break its "
+                            "overhead per contact down by phase")
+        parser.add_argument("--bench", choices=("ideal", "realistic"),
+                            help="with --recipe: the simulated lab's bench (default: the "
+                            "recipe's)")
 
     def run(self, args: argparse.Namespace) -> int:
+        if args.recipe:
+            from labflow_fourpoint.bench.overhead import run as run_recipe
+
+            return run_recipe(args)
         from labflow_fourpoint.bench.measure import run
 
         return run(args)

@@ -234,6 +234,7 @@ class FourPointProbe(ContactEffector):
         self.lit_total_s = 0.0  # the LEDs' lit time over this effector's life
         self._lit_since: float | None = None
         self._sample = math.nan  # a re-measure's intensity, for the next stored contact
+        self._plan: list[Pose] = []  # this slide's poses to measure, in order
 
     # -- estimates for dry runs --
 
@@ -267,6 +268,7 @@ class FourPointProbe(ContactEffector):
     async def plan_done(self, batch: str) -> None:
         """A slide's last contact is done: the next slide takes a reference of its own."""
         self.reference, self.since_reference = None, 0
+        self._plan = []
         if self._lit_since is not None:  # kept on for a re-measure this slide will not make
             await self.light.off()
             self._lights_out()
@@ -318,8 +320,13 @@ class FourPointProbe(ContactEffector):
                 safe = True
                 lap("safe")
 
-            lift = self.motion.lift if self.p.led_decay == "overlapped" else _nothing
-            lit = await self._sweep(lift, lap, "lit_sweep", before=make_safe)
+            async def lift() -> None:  # and on to the next contact, while the readings return
+                await self.motion.lift()
+                if not keep_lit:
+                    await self._go_on(pose)
+
+            during = lift if self.p.led_decay == "overlapped" else _nothing
+            lit = await self._sweep(during, lap, "lit_sweep", before=make_safe)
             lit_s = 0.5 * (start + lit_end[0])
             lap("lit_transfer")
         finally:
@@ -352,6 +359,19 @@ class FourPointProbe(ContactEffector):
         readings, _ = await asyncio.gather(self.meter.fetch_iv(), during())
         return Sweep(np.asarray(readings.voltage), np.asarray(readings.current),
                      list(readings.flags))
+
+    async def _go_on(self, pose: Pose) -> None:
+        """Move on to the pose after ``pose`` in the plan :meth:`prepare_plan` was handed
+        (its own move then finds the probe there). A move that fails is left to that contact,
+        which moves (and reports) for itself: this contact is measured and safe."""
+        plan = self._plan
+        nxt = next((plan[i + 1] for i, p in enumerate(plan[:-1]) if p == pose), None)
+        if nxt is None:
+            return
+        try:
+            await self.motion.move_to(nxt)
+        except Exception as exc:  # a fault; the next contact's own move deals with it
+            log.warning("moving on to the next contact failed (%s): left to it", exc)
 
     async def _dark(self) -> None:
         """LEDs off if they were kept on (for a re-measure that did not come), then what is
@@ -497,6 +517,7 @@ class FourPointProbe(ContactEffector):
         ``height_map_points`` of its planned poses, spread over it, and have the positioner
         fit its surface estimate to them (it then tracks from there). A device fault during
         the map is made safe and left to the contacts: they search from the last estimate."""
+        self._plan = list(poses)  # in the order they will be visited
         mapper = getattr(self.motion, "map_surface", None)
         if not self.p.height_map_points or mapper is None or not poses:
             return

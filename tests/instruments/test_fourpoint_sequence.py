@@ -189,3 +189,45 @@ def test_make_safe_order_source_then_light_then_lift(scripted_socket):
     assert tail[:3] == ["light on all", "meter output OFF", "light off"]
     # ... and the engine's make_safe runs the same order, ending with the lift.
     assert after == ["meter output OFF", "light off", "lift"]
+
+
+def test_after_the_lit_sweep_the_probe_moves_on_to_the_next_planned_pose(scripted_socket):
+    """Handed the slide's plan, a contact ends on the way to the next pose: lifted and moved
+    while its lit readings come back. The last pose has no next; a move that fails is left to
+    the next contact, and the measurement stands."""
+    probe, meter, log = probe_with(scripted_socket, "buffered")
+    plan = [Pose(5, 4, 10), Pose(6, 4, 10)]
+
+    async def go():
+        async with meter:
+            await probe.prepare_plan(plan)
+            first = await probe.measure(FILM, plan[0], 0)
+            mark = len(log)
+            last = await probe.measure(FILM, plan[1], 1)
+            return first, mark, last
+
+    first, mark, last = asyncio.run(go())
+    assert first.valid and last.valid
+    contact, second = log[:mark], log[mark:]
+    assert contact[-1] == "lift" and "move 6,4" in contact  # the next pose, inside contact 1
+    assert contact.index("move 6,4") > contact.index("meter output OFF")  # made safe first
+    assert not [e for e in second[second.index("touchdown"):] if e.startswith("move")]
+
+
+def test_a_failed_move_on_leaves_the_contact_measured(scripted_socket):
+    probe, meter, log = probe_with(scripted_socket, "buffered")
+    moves = probe.motion.move_to
+
+    async def refuse_the_next(pose):
+        if pose.x == 6:
+            raise RuntimeError("envelope")
+        await moves(pose)
+
+    probe.motion.move_to = refuse_the_next
+
+    async def go():
+        async with meter:
+            await probe.prepare_plan([Pose(5, 4, 10), Pose(6, 4, 10)])
+            return await probe.measure(FILM, Pose(5, 4, 10), 0)
+
+    assert asyncio.run(go()).valid

@@ -39,11 +39,11 @@ RECIPES = Path(__file__).resolve().parents[3] / "recipes"
 CAMPAIGN_RECIPE = RECIPES / "photoconductivity-campaign.yaml"
 PHASE_ROWS = [
     ("home (first contact only)", "home"), ("move", "move"),
-    ("touchdown (with contact check)", "touchdown"), ("contact settle", "contact_settle"),
-    ("LED decay left to wait", "dark_wait"), ("dark sweep", "dark_sweep"),
-    ("LED on-settle", "led_settle"), ("lit sweep", "lit_sweep"),
+    ("touchdown (with current verify)", "touchdown"), ("contact settle", "contact_settle"),
+    ("LED decay left to wait", "dark_wait"), ("contact check", "contact_check"),
+    ("dark sweep", "dark_sweep"), ("LED on-settle", "led_settle"), ("lit sweep", "lit_sweep"),
     ("make safe", "safe"), ("LED decay waited in contact", "decay_in_contact"),
-    ("lift", "lift"),
+    ("lit readings back, lifting meanwhile", "lit_transfer"), ("lift", "lift"),
 ]
 
 

@@ -43,7 +43,7 @@ PHASE_ROWS = [
     ("LED decay left to wait", "dark_wait"), ("contact check", "contact_check"),
     ("dark sweep", "dark_sweep"), ("LED on-settle", "led_settle"), ("lit sweep", "lit_sweep"),
     ("make safe", "safe"), ("LED decay waited in contact", "decay_in_contact"),
-    ("lit readings back, lifting meanwhile", "lit_transfer"), ("lift", "lift"),
+    ("lit readings back; lift, move on meanwhile", "lit_transfer"), ("lift", "lift"),
 ]
 
 

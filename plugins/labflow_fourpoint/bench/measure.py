@@ -28,7 +28,7 @@ PHASES = [
     ("LED settle", "led_settle"),
     ("lit sweep", "lit_sweep"),
     ("make safe (ramp, off, LEDs off)", "safe"),
-    ("lit readings back, lifting meanwhile", "lit_transfer"),
+    ("lit readings back; lift, move on meanwhile", "lit_transfer"),
     ("lift", "lift"),
 ]
 

@@ -65,8 +65,11 @@ def test_sweeps_cost_their_readings_and_their_bus_time(runs):
     fetch = SIM.round_trip_s + 40 * SIM.reading_transfer_s
     lift = MotionModel().z_time(MarlinParams(port="x").travel_z_mm - 0.95)
     assert _steady(runs["labflow"], "led_settle") == pytest.approx(SETTLE, abs=0.01)
-    assert _steady(runs["labflow"], "lit_transfer") == pytest.approx(max(fetch, lift),
-                                                                     abs=0.01)
+    # The last contact has no next pose to move on to: its lift alone, which hides the fetch;
+    # the one before it moves on as well (its successor's own move is then nothing).
+    transfer, moves = _steady(runs["labflow"], "lit_transfer"), _steady(runs["labflow"], "move")
+    assert transfer[-1] == pytest.approx(max(fetch, lift), abs=0.01)
+    assert transfer[0] > lift + 0.05 and moves[-1] == pytest.approx(0.0, abs=1e-3)
     # Point by point: one round trip (and a level-setting message) per reading.
     ideal_point = 40 * (READING + SIM.round_trip_s + SIM.message_s)
     assert point == pytest.approx(ideal_point, abs=0.05)

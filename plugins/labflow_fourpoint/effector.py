@@ -20,12 +20,13 @@ measured.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import inspect
 import logging
 import math
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -59,7 +60,7 @@ from labflow_fourpoint.drift import LedDrift, Reference
 log = logging.getLogger("labflow.fourpoint")
 
 PHASES = ("move", "touchdown", "contact_settle", "dark_wait", "contact_check", "dark_sweep",
-          "led_settle", "lit_sweep", "safe", "decay_in_contact", "lift")
+          "led_settle", "lit_sweep", "safe", "lit_transfer", "decay_in_contact", "lift")
 DRIFT_FLAG = 0.02  # LED intensity off its start by more than this is flagged in the summary
 APPROACH_MM = 1.0  # a reference is approached from this far off in -X and -Y, every time
 
@@ -97,6 +98,9 @@ class FourPointParams(ContactParams):
         "verify", description="verify: trust the positioner's surface estimate and check the "
         "contact with one reading; onset: find the surface by current onset at the verify bias "
         "(a reading per step), which also keeps the estimate tracking Z drift")
+    onset_nplc: float = Field(
+        0.2, ge=0.01, le=10, description="integration of a current-onset reading, in NPLC "
+        "(taken without source delay: the bias is held while the tips come down)")
     height_map_points: int = Field(
         0, ge=0, le=25, description="touch-offs by current onset, spread over each slide's "
         "planned contacts, before its first contact (0: none)")
@@ -256,6 +260,7 @@ class FourPointProbe(ContactEffector):
         self.lit_total_s = 0.0  # the LEDs' lit time over this effector's life
         self._lit_since: float | None = None
         self._sample = math.nan  # a re-measure's intensity, for the next stored contact
+        self._plan: list[Pose] = []  # this slide's poses to measure, in order
 
     # -- estimates for dry runs --
 
@@ -290,6 +295,10 @@ class FourPointProbe(ContactEffector):
     async def plan_done(self, batch: str) -> None:
         """A slide's last contact is done: the next slide takes a reference of its own."""
         self.reference, self.since_reference = None, 0
+        self._plan = []
+        if self._lit_since is not None:  # kept on for a re-measure this slide will not make
+            await self.light.off()
+            self._lights_out()
 
     async def visit(self, film: Film, pose: Pose, index: int) -> Measurement:
         for attempt in range(self.p.contact_retries + 1):
@@ -311,33 +320,62 @@ class FourPointProbe(ContactEffector):
 
     async def in_contact(self, film: Film, pose: Pose, contact: Contact, lap: Lap) -> Any:
         clock = clocks.get()
+        safe = False
         try:
             await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
             lap("contact_settle")
-            await self._wait_dark()
+            await self._dark()
             lap("dark_wait")
             contact, seat = await self._seat(contact)
             lap("contact_check")
             if seat.failed:
                 return Readings(None, None, seat, contact)
-            dark, lit, lit_s, record = await self._sweeps(lap)
+            record: SweepRecord | None = None
+            if self.p.sweep.mode == "full":
+                dark, lit, lit_s = await self._overlapped_sweeps(pose, lap)
+                safe = True
+            else:  # the adaptive sweep, its own way (the transfers in its sweeps)
+                out = await adaptive_sweeps(self, self.p.sweep, self.voltages, self.limits, lap)
+                dark, lit, lit_s, record = (Sweep(*out.dark), Sweep(*out.lit), out.lit_s,
+                                            out.record)
         finally:
-            await self._safe_contact()
-            lap("safe")
+            if not safe:
+                await self._safe_contact()
+                lap("safe")
         if self.p.led_decay == "in_contact" and hasattr(self.light, "wait_dark"):
             await self.light.wait_dark()
             lap("decay_in_contact")
         return Readings(dark, lit, seat, contact, lit_s, record)
 
-    async def _sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float, SweepRecord | None]:
-        """Dark and lit: the paper's full sweeps, or the adaptive sweep where it is chosen."""
-        if self.p.sweep.mode == "full":
-            return (*await self.full_sweeps(lap), None)
-        out = await adaptive_sweeps(self, self.p.sweep, self.voltages, self.limits, lap)
-        return Sweep(*out.dark), Sweep(*out.lit), out.lit_s, out.record
+    async def _overlapped_sweeps(self, pose: Pose, lap: Lap) -> tuple[Sweep, Sweep, float]:
+        """The paper's sweeps, the contact made safe after them. A meter that keeps a sweep's
+        readings in its buffer sends them back while the LEDs settle (dark), and while the
+        probe lifts and moves on to the next pose (lit), once the contact is safe."""
+        dark = await self._sweep(self._lights_on, lap, "dark_sweep")
+        lap("led_settle")
+        start = self._lit_now()
+        lit_end: list[float] = []
+        # A re-measure of the reference comes next: keep the LEDs on for it, risen.
+        keep_lit = self._remeasure_next() and self.p.led_decay == "overlapped"
+
+        async def make_safe() -> None:
+            lit_end.append(self._lit_now())
+            await (self.meter.make_safe() if keep_lit else self._safe_contact())
+            lap("safe")
+
+        async def lift() -> None:  # and on to the next contact, while the readings return
+            await self.motion.lift()
+            if not keep_lit:
+                await self._go_on(pose)
+
+        during = lift if self.p.led_decay == "overlapped" else _nothing
+        lit = await self._sweep(during, lap, "lit_sweep", before=make_safe)
+        lap("lit_transfer")
+        return dark, lit, 0.5 * (start + lit_end[0])
 
     async def full_sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float]:
-        """The paper's sweeps, LEDs off to on: every voltage dark, then every one lit."""
+        """The paper's sweeps, LEDs off to on: every voltage dark, then every one lit (the
+        adaptive sweep's fallback; a full-sweep contact overlaps its transfers, in_contact)."""
         dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
         lap("dark_sweep")
         await self._lights_on()
@@ -368,6 +406,49 @@ class FourPointProbe(ContactEffector):
 
     def lit_now(self) -> float:
         return self._lit_now()
+
+    async def _sweep(self, during: Callable[[], Awaitable[Any]], lap: Lap, phase: str,
+                     before: Callable[[], Awaitable[Any]] | None = None) -> Sweep:
+        """The sweep (lapped as ``phase``), then ``before()``, then ``during()``: while the
+        readings come back, where the meter leaves them in its buffer (``start_iv`` and
+        ``fetch_iv``); after them otherwise."""
+        start_iv = getattr(self.meter, "start_iv", None)
+        buffered = (self.p.sweep_mode or getattr(self.meter, "mode", "")) == "buffered"
+        if start_iv is None or not buffered:
+            sweep = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+            lap(phase)
+            if before is not None:
+                await before()
+            await during()
+            return sweep
+        await start_iv(self.voltages)
+        lap(phase)
+        if before is not None:
+            await before()
+        readings, _ = await asyncio.gather(self.meter.fetch_iv(), during())
+        return Sweep(np.asarray(readings.voltage), np.asarray(readings.current),
+                     list(readings.flags))
+
+    async def _go_on(self, pose: Pose) -> None:
+        """Move on to the pose after ``pose`` in the plan :meth:`prepare_plan` was handed
+        (its own move then finds the probe there). A move that fails is left to that contact,
+        which moves (and reports) for itself: this contact is measured and safe."""
+        plan = self._plan
+        nxt = next((plan[i + 1] for i, p in enumerate(plan[:-1]) if p == pose), None)
+        if nxt is None:
+            return
+        try:
+            await self.motion.move_to(nxt)
+        except Exception as exc:  # a fault; the next contact's own move deals with it
+            log.warning("moving on to the next contact failed (%s): left to it", exc)
+
+    async def _dark(self) -> None:
+        """LEDs off if they were kept on (for a re-measure that did not come), then what is
+        left of their decay."""
+        if self._lit_since is not None:
+            await self.light.off()
+            self._lights_out()
+        await self._wait_dark()
 
     async def _wait_dark(self) -> None:
         if hasattr(self.light, "wait_dark"):
@@ -431,6 +512,19 @@ class FourPointProbe(ContactEffector):
             await self.motion.home()
         await self.motion.move_to(near)
 
+    def _remeasure_next(self) -> bool:
+        """Whether the next contact starts with a re-measure of the reference."""
+        return (self.p.drift_reference and self.reference is not None
+                and self.since_reference + 1 >= self.p.drift_every)
+
+    def _risen(self) -> bool:
+        """The LEDs have been lit long enough for a re-measure's sweep: the board's settle
+        and ``drift_settle_s`` (a contact's lit sweep that kept them on is far longer)."""
+        if self._lit_since is None:
+            return False
+        settle = float(getattr(getattr(self.light, "p", None), "settle_s", 1.0))
+        return clocks.get().now() - self._lit_since >= settle + self.p.drift_settle_s
+
     async def _remeasure_reference(self) -> float:
         """The slide's reference again, a short lit sweep: the LEDs' intensity now (NaN when
         the re-measure could not be made or its contact is poor)."""
@@ -447,12 +541,13 @@ class FourPointProbe(ContactEffector):
                 return math.nan
             try:
                 await clocks.get().sleep(self.p.contact_settle_s)
-                await self._wait_dark()
+                await self._wait_dark()  # nothing to wait for when the LEDs were kept on
                 contact, seat = await self._seat(contact)
                 if seat.poor or seat.failed or seat.flags:
                     return math.nan
-                await self._lights_on()
-                await clocks.get().sleep(self.p.drift_settle_s)
+                if not self._risen():
+                    await self._lights_on()
+                    await clocks.get().sleep(self.p.drift_settle_s)
                 start = self._lit_now()
                 lit = await run_sweep(self.meter, voltages, self.p.sweep_mode)
                 lit_s = 0.5 * (start + self._lit_now())
@@ -491,6 +586,7 @@ class FourPointProbe(ContactEffector):
         ``height_map_points`` of its planned poses, spread over it, and have the positioner
         fit its surface estimate to them (it then tracks from there). A device fault during
         the map is made safe and left to the contacts: they search from the last estimate."""
+        self._plan = list(poses)  # in the order they will be visited
         mapper = getattr(self.motion, "map_surface", None)
         if not self.p.height_map_points or mapper is None or not poses:
             return
@@ -510,6 +606,17 @@ class FourPointProbe(ContactEffector):
         if hasattr(self.meter, "measure_current"):
             return float(await self.meter.measure_current(bias))
         return float(np.asarray(await self.meter.sweep([bias]))[-1])
+
+    async def _onset_current(self) -> float:
+        """One quick reading at the verify bias, for current onset: the source holds that
+        level while the tips come down, so no source delay is needed (no level changes), and
+        a short integration (``onset_nplc``) keeps the noise far under the floor."""
+        burst = getattr(self.meter, "burst", None)
+        if burst is None:
+            return await self._current()
+        bias = float(self.p.v_start if self.p.verify_bias_V is None else self.p.verify_bias_V)
+        readings = await burst(bias, 1, self.p.onset_nplc)
+        return float(np.asarray(readings.current)[0])
 
     async def _conducts(self) -> bool:
         """One reading at the verify bias; the source is made safe again if nothing flows."""
@@ -661,7 +768,7 @@ class OnsetSensor:
         self.probe = probe
 
     async def touching(self) -> bool:
-        current = abs(await self.probe._current())
+        current = abs(await self.probe._onset_current())
         return not current <= self.probe.p.verify_floor_A
 
 
@@ -681,6 +788,10 @@ def spread_out(poses: Sequence[Pose], n: int) -> list[Pose]:
         chosen.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.hypot(*(xy - xy[chosen[-1]]).T))
     return [poses[i] for i in chosen]
+
+
+async def _nothing() -> None:
+    return None
 
 
 def _sweep_fields(record: SweepRecord) -> dict[str, Any]:

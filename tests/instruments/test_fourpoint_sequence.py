@@ -51,7 +51,7 @@ class Photoconductor:
         elif head == ":OUTP":
             self.output = arg == "ON"
             self.log.append(f"meter output {arg}")
-        elif head == ":READ?":
+        elif head in (":READ?", ":INIT"):
             self.log.append("meter read lit" if self.light.lit else "meter read dark")
             n = int(self.sweep[":SOUR:SWE:POIN"]) if self.mode == "SWE" else 1
             if self.mode == "SWE":
@@ -59,7 +59,15 @@ class Photoconductor:
             else:
                 vs = np.full(self.count, self.level)
             g = G_DARK + (G_PH if self.light.lit else 0.0)
-            return ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
+            readings = ",".join(f"{v:.6e},{g * v:.6e},0" for v in vs)
+            if head == ":READ?":
+                return readings
+            self.trace = readings  # :INIT keeps them in the buffer, for :TRAC:DATA?
+        elif head == "*OPC?":
+            return "1"
+        elif head == ":TRAC:DATA?":
+            self.log.append("meter fetch")
+            return self.trace
         return None
 
 
@@ -128,18 +136,21 @@ def test_one_contact_in_order_and_g_ph(scripted_socket, mode):
     assert m.fields["g_dark_S"] == pytest.approx(G_DARK, rel=1e-3)
     assert len(m.arrays["voltage"]) == 40 and m.arrays["voltage"][0] == -40
     events = [e for i, e in enumerate(log) if i == 0 or e != log[i - 1]]  # points repeat
-    contact = events[: events.index("lift") + 1]
-    assert contact == [
+    # Buffered, the readings come back after the sweep: the dark ones while the LEDs go on,
+    # the lit ones while the probe lifts, once the LEDs are off and the source is safe. Each
+    # pair runs at once on two devices, so either may log first.
+    fetch = {"meter fetch"} if mode == "buffered" else set()
+    contact = events[: events.index("lift") + 1 + len(fetch)]
+    lit = contact.index("meter read lit")
+    assert contact[:lit - 1 - len(fetch)] == [
         "move 5,4",
         "touchdown",
         "meter output ON",
-        "meter read dark",
-        "light on all",
-        "meter read lit",
-        "meter output OFF",
-        "light off",
-        "lift",
+        "meter read dark",  # the contact check's burst at the bias, then the dark sweep
     ]
+    assert set(contact[lit - 1 - len(fetch):lit]) == {"light on all"} | fetch
+    assert contact[lit:lit + 3] == ["meter read lit", "meter output OFF", "light off"]
+    assert set(contact[lit + 3:]) == {"lift"} | fetch
 
 
 def test_an_off_film_pose_is_skipped_untouched(scripted_socket):
@@ -178,3 +189,45 @@ def test_make_safe_order_source_then_light_then_lift(scripted_socket):
     assert tail[:3] == ["light on all", "meter output OFF", "light off"]
     # ... and the engine's make_safe runs the same order, ending with the lift.
     assert after == ["meter output OFF", "light off", "lift"]
+
+
+def test_after_the_lit_sweep_the_probe_moves_on_to_the_next_planned_pose(scripted_socket):
+    """Handed the slide's plan, a contact ends on the way to the next pose: lifted and moved
+    while its lit readings come back. The last pose has no next; a move that fails is left to
+    the next contact, and the measurement stands."""
+    probe, meter, log = probe_with(scripted_socket, "buffered")
+    plan = [Pose(5, 4, 10), Pose(6, 4, 10)]
+
+    async def go():
+        async with meter:
+            await probe.prepare_plan(plan)
+            first = await probe.measure(FILM, plan[0], 0)
+            mark = len(log)
+            last = await probe.measure(FILM, plan[1], 1)
+            return first, mark, last
+
+    first, mark, last = asyncio.run(go())
+    assert first.valid and last.valid
+    contact, second = log[:mark], log[mark:]
+    assert contact[-1] == "lift" and "move 6,4" in contact  # the next pose, inside contact 1
+    assert contact.index("move 6,4") > contact.index("meter output OFF")  # made safe first
+    assert not [e for e in second[second.index("touchdown"):] if e.startswith("move")]
+
+
+def test_a_failed_move_on_leaves_the_contact_measured(scripted_socket):
+    probe, meter, log = probe_with(scripted_socket, "buffered")
+    moves = probe.motion.move_to
+
+    async def refuse_the_next(pose):
+        if pose.x == 6:
+            raise RuntimeError("envelope")
+        await moves(pose)
+
+    probe.motion.move_to = refuse_the_next
+
+    async def go():
+        async with meter:
+            await probe.prepare_plan([Pose(5, 4, 10), Pose(6, 4, 10)])
+            return await probe.measure(FILM, Pose(5, 4, 10), 0)
+
+    assert asyncio.run(go()).valid

@@ -375,15 +375,14 @@ class FourPointProbe(ContactEffector):
 
     async def full_sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float]:
         """The paper's sweeps, LEDs off to on: every voltage dark, then every one lit (the
-        adaptive sweep's fallback; a full-sweep contact overlaps its transfers, in_contact)."""
-        dark = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
-        lap("dark_sweep")
-        await self._lights_on()
+        adaptive sweep's fallback). The dark readings come back while the LEDs settle, as in
+        a full-sweep contact, so a film whose current remembers its bias (a hysteretic one)
+        sees the same timing either way; the contact stays in place after the lit ones."""
+        dark = await self._sweep(self._lights_on, lap, "dark_sweep")
         lap("led_settle")
         start = self._lit_now()
-        lit = await run_sweep(self.meter, self.voltages, self.p.sweep_mode)
+        lit = await self._sweep(_nothing, lap, "lit_sweep")
         lit_s = 0.5 * (start + self._lit_now())
-        lap("lit_sweep")
         return dark, lit, lit_s
 
     # -- the adaptive sweep's host (adaptive_sweep.Host) --

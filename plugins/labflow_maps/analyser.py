@@ -25,13 +25,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from labflow.protocols import Film, Measurement
-from labflow_maps.interpolate import approximate_region, gaussian_map, region_raster
+from labflow_maps.interpolate import (
+    approximate_region,
+    gaussian_map,
+    line_average_map,
+    region_raster,
+)
 from labflow_maps.trend import local_prediction, spearman
 
 SPREAD = "MAD"  # the spread reported: median absolute deviation from the median (unscaled)
@@ -45,6 +50,11 @@ class FilmMapsParams(BaseModel):
     mm_per_px: float | None = Field(
         0.1, gt=0, le=5, description="map resolution (None: the film mask's own)")
     sigma_mm: float = Field(1.0, gt=0, le=50, description="Gaussian kernel width")
+    map_model: Literal["gaussian", "line-gp"] = Field(
+        "gaussian", description="gaussian: kernel-weighted contact values; line-gp: a Gaussian "
+        "process fitted to the contacts as line averages")
+    gp_length_mm: float = Field(
+        2.0, gt=0, le=50, description="line-gp: the Gaussian process's length scale")
     within_ratio: float = Field(
         0.85, gt=0, lt=1,
         description="flag a contact below this x the film's upper half of contacts")
@@ -108,7 +118,10 @@ class FilmMaps:
                                         film.metadata, p.probe_mm)
             mask, frame = region_raster(region, p.mm_per_px)
             approximate = True
-        grid = gaussian_map(mask, frame, segments, values, p.sigma_mm)
+        if p.map_model == "line-gp":
+            grid = line_average_map(mask, frame, segments, values, p.gp_length_mm)
+        else:
+            grid = gaussian_map(mask, frame, segments, values, p.sigma_mm)
         result: dict[str, Any] = {
             "film": film.id,
             "n": int(np.isfinite(values).sum()),

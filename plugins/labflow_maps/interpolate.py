@@ -1,10 +1,16 @@
-"""Gaussian interpolation of contact values over a film's mask.
+"""Maps of contact values over a film's mask: Gaussian interpolation, or a Gaussian process
+fitted to the contacts as line averages.
 
 A contact's value is the average along its segment (a four-point probe reads the line between
 its tips), so each map cell weighs a value by its distance to that contact's *segment*, not to
 the segment's midpoint: w_i = exp(-d_i^2 / (2 sigma^2)), and the cell holds sum(w_i v_i) /
 sum(w_i). The weights are normalised per cell in log space, so far from every contact a cell
 tends to the nearest contact's value instead of dividing zero by zero.
+
+:func:`line_average_map` treats each value as what it is, the mean of the field along its
+segment, and returns the posterior mean of a Gaussian process (squared-exponential kernel of
+``length_mm``, constant mean: the values' mean) given those line averages. It can put a
+gradient's high side beyond the contacts, where interpolation stops at the highest contact.
 """
 
 from __future__ import annotations
@@ -114,3 +120,49 @@ def gaussian_map(
     w = np.exp(logw - logw.max(axis=1, keepdims=True))
     out[ii, jj] = (w @ vals) / w.sum(axis=1)
     return out
+
+
+LINE_POINTS = 9  # quadrature points along a segment for its line average
+
+
+def line_average_map(
+    mask: np.ndarray,
+    frame: PixelFrame,
+    segments: np.ndarray,
+    values: np.ndarray,
+    length_mm: float,
+    nugget: float = 1e-3,
+) -> np.ndarray:
+    """The Gaussian-process posterior mean over ``mask`` given ``values`` as averages along
+    ``segments`` ((n, 2, 2): ends in mm); ``nugget`` is the measurement noise's variance over
+    the field's (prior) variance. NaN outside the mask, and everywhere with no value."""
+    out = np.full(mask.shape, np.nan, np.float32)
+    seg = np.asarray(segments, float).reshape(-1, 2, 2)
+    vals = np.asarray(values, float).reshape(-1)
+    if len(vals) != len(seg):
+        raise ValueError(f"{len(seg)} segments but {len(vals)} values")
+    if length_mm <= 0:
+        raise ValueError("the Gaussian process length scale must be > 0 mm")
+    if nugget <= 0:
+        raise ValueError("the Gaussian process nugget must be > 0")
+    keep = np.isfinite(vals)
+    seg, vals = seg[keep], vals[keep]
+    ii, jj = np.nonzero(mask)
+    if len(vals) == 0 or len(ii) == 0:
+        return out
+    n, q = len(seg), LINE_POINTS
+    t = (np.arange(q) + 0.5) / q
+    along = (seg[:, None, 0] + t[None, :, None] * (seg[:, 1] - seg[:, 0])[:, None, :])
+    along = along.reshape(n * q, 2)
+    cells = frame.to_mm(np.column_stack([jj, ii]).astype(float))
+    k_lines = _kernel(along, along, length_mm).reshape(n, q, n, q).mean(axis=(1, 3))
+    k_cells = _kernel(cells, along, length_mm).reshape(len(cells), n, q).mean(axis=2)
+    mean = float(vals.mean())
+    weights = np.linalg.solve(k_lines + nugget * np.eye(n), vals - mean)
+    out[ii, jj] = mean + k_cells @ weights
+    return out
+
+
+def _kernel(a: np.ndarray, b: np.ndarray, length_mm: float) -> np.ndarray:
+    d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=-1)
+    return np.exp(-0.5 * d2 / length_mm ** 2)

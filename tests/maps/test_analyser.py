@@ -163,3 +163,27 @@ def test_a_defect_under_several_extra_contacts_is_judged_against_the_upper_half(
     values = np.array([1.571, 1.052, 0.948, 0.927])
     assert within_ratio(values) == pytest.approx(0.927 / np.median([1.052, 1.571]))
     assert FilmMaps().p.within_ratio > within_ratio(values)
+
+
+def test_the_line_gp_map_model_fits_the_contacts_as_line_averages(
+        disc_film, reading, three_contacts):
+    from labflow.geometry import PixelFrame
+
+    values = [2e-8, 3e-8, 7e-8]
+    film, ms = _film_readings(disc_film, reading, three_contacts, "F", values)
+
+    def line_means(params):
+        m = FilmMaps(**params).analyse_film(film, ms)["map"]
+        frame = PixelFrame(m["origin_mm"], m["mm_per_px"])
+        out = []
+        for meas in ms:
+            a, b = meas.pose.endpoints(4.5)
+            pts = a + np.linspace(0.05, 0.95, 19)[:, None] * (b - a)
+            px = np.rint(frame.to_px(pts)).astype(int)
+            out.append(float(np.mean(m["values"][px[:, 1], px[:, 0]])))
+        return np.array(out)
+
+    assert line_means({"map_model": "line-gp"}) == pytest.approx(values, rel=0.05)
+    assert line_means({}) != pytest.approx(values, rel=0.05)  # interpolation blurs them
+    with pytest.raises(ValueError, match="map_model"):
+        FilmMaps(map_model="kriging")

@@ -79,3 +79,65 @@ def test_a_mask_is_resampled_to_the_asked_resolution():
     assert mask.sum() * 0.04 == pytest.approx(region.area(), rel=0.05)
     centre = frame.to_mm(np.argwhere(mask).mean(axis=0)[::-1])
     assert np.allclose(centre, [5.0 + 50 * 0.05, 7.0 + 50 * 0.05], atol=0.1)
+
+
+# --- line_average_map: a Gaussian process on the contacts as line averages -----------------
+
+
+def _cells(mask: np.ndarray, frame: PixelFrame) -> np.ndarray:
+    ii, jj = np.nonzero(mask)
+    return frame.to_mm(np.column_stack([jj, ii]).astype(float))
+
+
+def _line_mean(out: np.ndarray, frame: PixelFrame, seg: np.ndarray, n: int = 41) -> float:
+    t = np.linspace(0, 1, n)[:, None]
+    pts = seg[0] + t * (seg[1] - seg[0])
+    px = np.rint(frame.to_px(pts)).astype(int)
+    return float(np.mean(out[px[:, 1], px[:, 0]]))
+
+
+def _four_contacts() -> np.ndarray:
+    poses = [Pose(3.0, 1.5, 0.0), Pose(3.0, 4.5, 0.0), Pose(1.6, 3.0, 90.0), Pose(4.4, 3.0, 90.0)]
+    return np.concatenate([_segment(p) for p in poses])
+
+
+def test_line_average_map_recovers_a_linear_field_better_than_interpolation():
+    from labflow_maps.interpolate import line_average_map
+
+    mask, frame = _square()
+    seg = _four_contacts()
+    field = lambda p: 1.0 + 0.1 * p[..., 0] - 0.05 * p[..., 1]  # noqa: E731
+    readings = field(seg.mean(axis=1))  # a linear field's line average is its midpoint value
+    truth = field(_cells(mask, frame))
+    gp = line_average_map(mask, frame, seg, readings, 2.0)[mask]
+    interpolated = gaussian_map(mask, frame, seg, readings, 1.0)[mask]
+    gp_rmse = float(np.sqrt(np.mean((gp - truth) ** 2)))
+    interpolated_rmse = float(np.sqrt(np.mean((interpolated - truth) ** 2)))
+    assert gp_rmse < 0.5 * interpolated_rmse
+    assert gp_rmse < 0.3 * float(truth.std())  # far better than the best flat map
+
+
+def test_line_average_map_averages_back_to_each_reading_along_its_segment():
+    from labflow_maps.interpolate import line_average_map
+
+    mask, frame = _square()
+    seg = _four_contacts()
+    readings = np.array([1.0, 1.4, 0.9, 1.2])
+    out = line_average_map(mask, frame, seg, readings, 2.0)
+    assert [_line_mean(out, frame, s) for s in seg] == pytest.approx(readings, abs=0.02)
+    # Interpolation does not: each cell on a line is pulled towards the other contacts.
+    blurred = gaussian_map(mask, frame, seg, readings, 1.0)
+    misses = [abs(_line_mean(blurred, frame, s) - r) for s, r in zip(seg, readings, strict=True)]
+    assert max(misses) > 0.05
+
+
+def test_line_average_map_one_value_nan_and_empty():
+    from labflow_maps.interpolate import line_average_map
+
+    mask, frame = _square()
+    seg = np.concatenate([_segment(Pose(3.0, 3.0, 0.0)), _segment(Pose(3.0, 4.0, 0.0))])
+    out = line_average_map(mask, frame, seg, np.array([np.nan, 4.0]), 2.0)
+    assert np.allclose(out[mask], 4.0) and np.isnan(out[~mask]).all()
+    assert np.isnan(line_average_map(mask, frame, seg, np.array([np.nan] * 2), 2.0)).all()
+    with pytest.raises(ValueError, match="length scale"):
+        line_average_map(mask, frame, seg, np.array([1.0, 2.0]), 0.0)

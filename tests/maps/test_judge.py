@@ -198,3 +198,31 @@ def test_kept_runs_are_judged_again_without_running(small_run, tmp_path, capsys)
     assert figures_["fixed"]["films"] == len(judge_run(run_dir, {}))
     assert "judged again from" in capsys.readouterr().out
     assert (tmp_path / "kept" / "fixed" / "films.json").is_file()
+
+
+def test_map_model_judges_kept_runs_with_the_asked_map(small_run, tmp_path, capsys):
+    import argparse
+    import json
+    import shutil
+
+    from labflow_maps.bench import MapsBench
+
+    run_dir, _ = small_run
+    recipe = Path(__file__).resolve().parents[2] / "recipes" / "photoconductivity-campaign.yaml"
+    arm_recipe(recipe, "fixed", 2, 3000, tmp_path / "kept" / "fixed", {})
+    shutil.copytree(run_dir, tmp_path / "kept" / "fixed" / "run",
+                    ignore=shutil.ignore_patterns("report"))
+    medians = {}
+    for model in ("gaussian", "line-gp"):
+        args = argparse.Namespace(pipeline=True, judge=str(tmp_path / "kept"), slides=None,
+                                  seed=None, arm="both", policy="disagreement", max_extra=3,
+                                  recipe=None, json=str(tmp_path / f"{model}.json"), keep=None,
+                                  map_model=model)
+        assert MapsBench().run(args) == 0
+        assert f"maps: {model}" in capsys.readouterr().out
+        medians[model] = json.loads((tmp_path / f"{model}.json").read_text())["fixed"][
+            "map_rmse_median"]
+    rows = judge_run(run_dir, {"map_model": "line-gp"})
+    assert medians["line-gp"] == pytest.approx(
+        float(np.median([r["rmse"] for r in rows if r["rmse"] is not None])), abs=1e-4)
+    assert medians["line-gp"] != medians["gaussian"]

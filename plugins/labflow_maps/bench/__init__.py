@@ -39,6 +39,9 @@ class MapsBench:
         parser.add_argument("--judge", metavar="DIR",
                             help="judge the runs an earlier --keep kept in DIR again, with "
                             "today's analyser, instead of running (--pipeline)")
+        parser.add_argument("--map-model", choices=("gaussian", "line-gp"),
+                            help="map the films with this model instead of the recipe's "
+                            "film-maps setting (--pipeline)")
 
     def run(self, args: argparse.Namespace) -> int:
         from labflow_maps.bench.modes import run

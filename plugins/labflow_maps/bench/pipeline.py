@@ -234,6 +234,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{keep} exists already: keep each bench run in a new folder")
     doc = yaml.safe_load(recipe.read_text())
     params, k = analysis_params(doc), contacts_per_film_asked(doc)
+    if getattr(args, "map_model", None):
+        params["map_model"] = args.map_model
     arms: tuple[str, ...] = ARMS if args.arm == "both" else (args.arm,)
     if judge is not None:
         arms = tuple(a for a in arms if (judge / a / "run").is_dir())
@@ -257,6 +259,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{recipe.name}, {len(seeds)} slide(s) (seeds {seeds[0]}..{seeds[-1]}), k = {k}"
           + (f", adaptive: {policy['policy']}, max_extra {policy.get('max_extra', 3)}"
              if policy else "")
+          + f"; maps: {params.get('map_model', 'gaussian')}"
           + (f"; judged again from {judge}" if judge else "") + f"; {wall:.0f} s of wall time")
     print(format_table(("", *arms), [(label, *(_cell(columns[a][key]) for a in arms))
                                      for label, key in ROWS]))

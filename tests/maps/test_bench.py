@@ -36,3 +36,24 @@ def test_noise_scatters_readings_at_the_asked_level():
 def test_bad_arguments_are_one_line_errors():
     with pytest.raises(UsageError, match="--slides"):
         MapsBench().run(argparse.Namespace(slides=0, seed=0, k=3, noise=0.003))
+
+
+def test_the_study_floor_fits_a_quadratic_exactly_and_a_plane_does_not():
+    from labflow_maps.bench.study import _oracle
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 8, (400, 2))
+    field = 1.0 + 0.2 * pts[:, 0] - 0.1 * pts[:, 1] + 0.03 * pts[:, 0] * pts[:, 1]
+    assert np.allclose(_oracle(pts, field, 2), field)
+    assert not np.allclose(_oracle(pts, field, 1), field, atol=1e-3)
+
+
+def test_the_study_prints_every_model_and_count_on_one_slide(capsys):
+    from labflow_maps.bench.study import COUNTS, MODELS, main
+
+    assert main(["--seed", "1000", "--slides", "1"]) == 0
+    out = capsys.readouterr().out
+    for model in MODELS:
+        for k in COUNTS:
+            assert f"{model:9s} k={k}: 0." in out
+    assert "truth's own best plane" in out

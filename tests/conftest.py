@@ -65,3 +65,25 @@ def _run_labflow(*args: str, timeout: float = 300) -> subprocess.CompletedProces
 def run_labflow():
     """Run the ``labflow`` command in a subprocess: ``run_labflow("run", recipe, ...)``."""
     return _run_labflow
+
+
+# pytest-xdist makes session fixtures once per worker, and `--dist loadfile` may send two files
+# that share one to two workers: these folders' files go to one worker as a whole.
+SHARED_SESSION_FIXTURES = (
+    "tests/authoring/",  # authoring_plugins: a venv with every kind installed, then tested
+)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config: pytest.Config, log):
+    """``--dist loadfile``, but with each folder above kept together on one worker."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class LoadFileSharing(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            path = super()._split_scope(nodeid)
+            return next((d for d in SHARED_SESSION_FIXTURES if path.startswith(d)), path)
+
+    return LoadFileSharing(config, log)

@@ -74,9 +74,24 @@ SHARED_SESSION_FIXTURES = (
 )
 
 
+# The longest files and folders (docs/benchmarks.md, "Test suite"), handed out first: xdist
+# otherwise orders them by test count, and these few-test ones would end the run on one worker.
+LONGEST_FIRST = (
+    "tests/store/test_station.py",
+    "tests/campaign/test_registration.py",
+    "tests/authoring/",
+    "tests/engine/test_counts.py",
+    "tests/throughput/test_placement_bench.py",
+    "tests/marlin/test_height.py",
+    "tests/engine/test_durability.py",
+    "tests/sim/test_slide.py",
+)
+
+
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_make_scheduler(config: pytest.Config, log):
-    """``--dist loadfile``, but with each folder above kept together on one worker."""
+    """``--dist loadfile``, with each folder above kept together on one worker and the
+    longest work handed out first."""
     if config.getvalue("dist") != "loadfile":
         return None
     from xdist.scheduler import LoadFileScheduling
@@ -85,5 +100,11 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):
         def _split_scope(self, nodeid: str) -> str:
             path = super()._split_scope(nodeid)
             return next((d for d in SHARED_SESSION_FIXTURES if path.startswith(d)), path)
+
+        def _assign_work_unit(self, node) -> None:
+            for scope in reversed(LONGEST_FIRST):
+                if scope in self.workqueue:
+                    self.workqueue.move_to_end(scope, last=False)
+            super()._assign_work_unit(node)
 
     return LoadFileSharing(config, log)

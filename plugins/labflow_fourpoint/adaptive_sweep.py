@@ -35,9 +35,17 @@ from typing import Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-from scipy import stats
 
 from labflow_fourpoint.analysis import QualityLimits, photoconductance
+
+
+def _stats():
+    """scipy.stats, imported when a sweep is judged: it takes about a second to import, and
+    every ``labflow`` command loads this plugin."""
+    from scipy import stats
+
+    return stats
+
 
 ALPHA = 0.01  # a bend or hysteresis counts only when this unlikely to be the noise's
 CONFIDENCE = 0.95  # the G_ph interval the tolerance bounds
@@ -187,7 +195,7 @@ def bend(v: np.ndarray, i: np.ndarray) -> tuple[float, float]:
     if rss3 <= 0:
         return size, 0.0 if rss1 > 0 else 1.0
     f = ((rss1 - rss3) / 2) / (rss3 / (n - 4))
-    return size, float(stats.f.sf(f, 2, n - 4))
+    return size, float(_stats().f.sf(f, 2, n - 4))
 
 
 def lag(v: np.ndarray, lists: np.ndarray, memory: float) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +229,7 @@ def hysteresis(v: np.ndarray, i: np.ndarray, lists: np.ndarray) -> tuple[float, 
         swing = abs(coef[1]) * (v.max() - v.min())
         size = float(np.abs(coef[2] * history).max() / swing) if swing > 0 else math.inf
         se = math.sqrt(cov[2, 2]) if cov[2, 2] > 0 else 0.0
-        p = float(2 * stats.t.sf(abs(coef[2]) / se, dof)) if se else float(coef[2] == 0)
+        p = float(2 * _stats().t.sf(abs(coef[2]) / se, dof)) if se else float(coef[2] == 0)
         if best is None or rss < best[0]:
             best = (rss, size, p)
     return (0.0, 1.0) if best is None else best[1:]
@@ -262,7 +270,7 @@ def interval(v: np.ndarray, i_dark: np.ndarray, i_light: np.ndarray) -> tuple[fl
     var = se_lit**2 + se_dark**2
     quartic = se_lit**4 + se_dark**4
     dof = (n - 2) * var**2 / quartic if quartic > 0 else n - 2
-    t = float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof))
+    t = float(_stats().t.ppf(0.5 + CONFIDENCE / 2, dof))
     return g_lit - g_dark, t * math.sqrt(var)
 
 

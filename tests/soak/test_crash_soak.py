@@ -22,9 +22,14 @@ def test_sigkill_at_ten_random_moments_then_resume_measures_each_pose_once(tmp_p
     recipe = tmp_path / "soak.yaml"
     expected = soak.write_recipe(recipe, films=5, truth_dir=tmp_path / "truth")
     assert len(expected) >= 12
-    # Wall-clock moments after each start: from before the lab is open to mid-run.
-    delays = list(np.random.default_rng(13).uniform(0.8, 3.0, size=10))
-    report = soak.kill_soak(recipe, tmp_path / "run", delays)
+    # Wall-clock moments: five after each start (from before the lab is open to about the
+    # first contact), five up to half a second after the session's first commit (mid-run).
+    rng = np.random.default_rng(13)
+    delays = list(rng.uniform(0.8, 3.0, size=5)) + list(rng.uniform(0.0, 0.5, size=5))
+    after_commit = [False] * 5 + [True] * 5
+    order = rng.permutation(10)
+    report = soak.kill_soak(recipe, tmp_path / "run", [delays[i] for i in order],
+                            after_commit=[after_commit[i] for i in order])
     assert report.kills == 10
     # Some kills must land mid-run, with part of the plan committed, for the soak to count.
     partial = [n for n in report.committed_at_kill if 0 < n < len(expected)]

@@ -64,6 +64,16 @@ def committed(run_dir: Path) -> dict[tuple[str, int], Row]:
     return {(f, i): (rid, status, t) for f, i, rid, status, t in rows}
 
 
+def _await_commit(proc: subprocess.Popen, run_dir: Path, before: int,
+                  timeout_s: float = 120.0) -> None:
+    """Until the run has committed more than ``before`` measurements (or has ended)."""
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        if len(committed(run_dir)) > before:
+            return
+        time.sleep(0.02)
+
+
 @dataclass
 class SoakReport:
     kills: int = 0
@@ -77,18 +87,23 @@ class SoakReport:
 
 
 def kill_soak(recipe: Path, run_dir: Path, delays_s: list[float],
-              final_scale: str = "1e6") -> SoakReport:
+              final_scale: str = "1e6", after_commit: list[bool] | None = None) -> SoakReport:
     """Start (or resume) the run and SIGKILL it after each delay; then resume to the end.
 
+    A delay counts from the start, or, where ``after_commit`` says so, from the session's
+    first new commit: a start-up's length depends on the host, so kills timed from the start
+    alone may all land before the first contact on a slow one.
     After every kill, each measurement committed before it must still be there, unchanged
     (same row, same commit time): nothing committed is lost or measured again.
     """
     report = SoakReport()
     seen: dict[tuple[str, int], Row] = {}
-    for delay in delays_s:
+    for n, delay in enumerate(delays_s):
         # A run killed before it made its directory is started afresh, as a user would.
         where = ["--resume" if (run_dir / "store.sqlite").exists() else "--out", str(run_dir)]
         proc = labflow("run", str(recipe), *where)
+        if after_commit and after_commit[n]:
+            _await_commit(proc, run_dir, len(seen))
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=30)

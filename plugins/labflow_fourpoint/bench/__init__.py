@@ -30,10 +30,6 @@ class MeasureBench:
                             "recipe's)")
 
     def run(self, args: argparse.Namespace) -> int:
-        if args.recipe:
-            from labflow_fourpoint.bench.overhead import run as run_recipe
-
-            return run_recipe(args)
         from labflow_fourpoint.bench.measure import run
 
         return run(args)

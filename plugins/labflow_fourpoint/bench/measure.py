@@ -65,9 +65,14 @@ def _run(mode: str, contacts: int, seed: int, out: Path) -> tuple[list[dict[str,
 
 
 def run(args: argparse.Namespace) -> int:
-    """``labflow bench measure``: print the table."""
+    """``labflow bench measure``: print the table (with ``--recipe``, that recipe's
+    overhead breakdown instead)."""
     from labflow.errors import UsageError
 
+    if getattr(args, "recipe", None):
+        from labflow_fourpoint.bench.overhead import run as run_recipe
+
+        return run_recipe(args)
     if not 2 <= args.contacts <= 14:
         raise UsageError("--contacts must be between 2 and 14")
     means: dict[str, dict[str, float]] = {}

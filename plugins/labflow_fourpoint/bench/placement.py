@@ -50,7 +50,7 @@ import yaml
 
 from labflow.errors import UsageError
 from labflow.geometry import MaskRegion, PolygonRegion, Pose, Region
-from labflow.tables import format_table
+from labflow.tables import format_table, write_json
 
 BENCHES = ("ideal", "realistic")
 TRULY_VALID_MM = 0.3  # edge margin a contact must truly keep to count as truly valid
@@ -452,8 +452,5 @@ def run(args: argparse.Namespace) -> int:
     if args.keep:
         print(f"runs and truth (bench.json, contacts.jsonl) kept in {args.keep}")
     if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(columns, indent=2) + "\n")
-        except OSError as exc:
-            raise UsageError(f"{args.json}: cannot write the JSON ({exc.strerror})") from None
+        write_json(args.json, columns)
     return 0

@@ -217,7 +217,7 @@ def arm_figures(arm_dir: Path, arm: str, params: Mapping[str, Any], k: int | Non
 def run(args: argparse.Namespace) -> int:
     """``labflow bench maps --pipeline``: both arms' table, and ``--json``. With ``--judge
     DIR``, the arms kept there by an earlier ``--keep`` are judged again, not run."""
-    from labflow.tables import format_table
+    from labflow.tables import format_table, write_json
 
     if not 1 <= args.slides <= 29:
         raise UsageError("--slides must be between 1 and 29 with --pipeline")
@@ -270,8 +270,5 @@ def run(args: argparse.Namespace) -> int:
     if keep is not None and judge is None:
         print(f"runs, truth and judged films (films.json) kept in {keep}")
     if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(columns, indent=2) + "\n")
-        except OSError as exc:
-            raise UsageError(f"{args.json}: cannot write the JSON ({exc.strerror})") from None
+        write_json(args.json, columns)
     return 0

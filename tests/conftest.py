@@ -78,7 +78,6 @@ SHARED_SESSION_FIXTURES = (
 # otherwise orders them by test count, and these few-test ones would end the run on one worker.
 LONGEST_FIRST = (
     "tests/store/test_station.py",
-    "tests/store/test_station_recovery.py",
     "tests/campaign/test_registration.py",
     "tests/authoring/",
     "tests/engine/test_counts.py",

@@ -2,25 +2,96 @@
 
 from __future__ import annotations
 
+import csv
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
-pytest.importorskip("psycopg")
+from labflow.testing.postgres import PASSWORD
 
-from station_helpers import (  # noqa: E402  (needs psycopg)
-    ROOT,
-    every_planned_pose_once,
-    export,
-    finish,
-    rows,
-    station,
-    submit,
-)
+psycopg = pytest.importorskip("psycopg")
 
-from labflow.campaigns import Queue  # noqa: E402  (needs psycopg)
-from labflow.testing.postgres import PASSWORD  # noqa: E402
+from labflow.campaigns import Queue, run_name  # noqa: E402  (needs psycopg)
+from labflow.storage.postgresql import schema_name  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+SCALE = "1000000"
+
+
+@pytest.fixture
+def url(postgresql) -> str:
+    return postgresql.new_database()
+
+
+@pytest.fixture
+def recipe(small_slide_recipe, tmp_path) -> Path:
+    return small_slide_recipe("photoconductivity-campaign.yaml", tmp_path)
+
+
+def labflow(*args: str, **env: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "labflow", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **env})
+
+
+def station(recipe: Path, url: str, cid: int, name: str, out: Path, **env: str):
+    return labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name", name,
+                   "--out", out, "--time-scale", SCALE, **env)
+
+
+def submit(recipe: Path, url: str, slides: int) -> int:
+    done = subprocess.run([sys.executable, "-m", "labflow", "campaign", "submit", str(recipe),
+                           "--db", url, "--slides", str(slides)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout)
+
+
+def rows(url: str, cid: int, sql: str) -> list[tuple]:
+    with psycopg.connect(url) as conn:
+        conn.execute(f'SET search_path TO "{schema_name(run_name(cid))}"')
+        return conn.execute(sql).fetchall()
+
+
+def every_planned_pose_once(url: str, cid: int, slides: int) -> None:
+    planned = rows(url, cid, "SELECT batch, film, idx FROM targets WHERE status = 'planned'")
+    measured = rows(url, cid, "SELECT batch, film, idx FROM measurements")
+    assert len(measured) == len(set(measured))  # (the database refuses a twin anyway)
+    assert sorted(measured) == sorted(planned)
+    assert {b for b, _, _ in planned} == {str(n) for n in range(1, slides + 1)}
+
+
+def export(url: str, cid: int, out: Path) -> list[dict[str, str]]:
+    done = subprocess.run([sys.executable, "-m", "labflow", "export", "--db", url, "--campaign",
+                           str(cid), "--out", str(out)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    with open(out, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def wait_for_measurements(url: str, cid: int, proc: subprocess.Popen, n: int = 2) -> None:
+    """Until the station ``proc`` has committed ``n`` measurements of the campaign."""
+    table = f'"{schema_name(run_name(cid))}".measurements'
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        with psycopg.connect(url) as conn:
+            there = conn.execute("SELECT to_regclass(%s)", (table,)).fetchone()[0]
+            if there and conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] >= n:
+                return
+        assert proc.poll() is None, proc.communicate()[1]
+        time.sleep(0.1)
+    raise AssertionError(f"no {n} measurements within 120 s")
+
+
+def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
 
 
 def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
@@ -52,6 +123,35 @@ def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
     assert all(r["slide"] == r["batch"] for r in exported)
 
 
+def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, recipe,
+                                                                         tmp_path):
+    cid = submit(recipe, url, slides=1)
+    lease = {"LABFLOW_LEASE_S": "2"}
+    # A slower clock for the first station, so that it is killed in the middle of the slide.
+    first = labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name", "killed",
+                    "--out", tmp_path / "runs", "--time-scale", "2000", **lease)
+    wait_for_measurements(url, cid, first)
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=30)
+    kept = rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")
+    assert kept  # killed mid-slide, with poses measured
+    planned = rows(url, cid, "SELECT COUNT(*) FROM targets WHERE status = 'planned'")[0][0]
+    assert len(kept) < planned, "the station finished before it was killed"
+    second = station(recipe, url, cid, "rescuer", tmp_path / "runs", **lease)
+    rc, out, err = finish(second)
+    assert rc == 0, err
+    assert "slide 1 done" in out
+    every_planned_pose_once(url, cid, 1)
+    after = set(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements"))
+    assert set(kept) <= after  # what the killed station measured is kept, not rewritten
+    queue = Queue(url)
+    status = queue.status(cid)
+    queue.close()
+    assert status["slides"]["done"] == 1 and status["stations"]["rescuer"]["slides_done"] == 1
+    stations = {r["station"] for r in export(url, cid, tmp_path / "campaign.csv")}
+    assert stations == {"killed", "rescuer"}  # each pose traced to the station that measured it
+
+
 def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, small_slide_recipe,
                                                               tmp_path):
     cid = submit(recipe, url, slides=1)
@@ -74,6 +174,28 @@ def test_exporting_a_campaign_that_does_not_exist_is_one_line(url, recipe, tmp_p
     err = done.stderr.strip()
     assert done.returncode == 1 and len(err.splitlines()) == 1, err
     assert f"campaign {cid + 1} does not exist" in err and PASSWORD not in err
+
+
+def test_a_station_that_lost_its_lease_stops_and_leaves_the_slide_to_its_new_holder(
+        url, recipe, tmp_path):
+    cid = submit(recipe, url, slides=1)
+    lease = {"LABFLOW_LEASE_S": "2"}
+    stalled = labflow("station", recipe, "--db", url, "--campaign", str(cid), "--name",
+                      "stalled", "--out", tmp_path / "runs", "--time-scale", "2000", **lease)
+    wait_for_measurements(url, cid, stalled)
+    stalled.send_signal(signal.SIGSTOP)  # alive, but silent past its lease
+    try:
+        rc, out, err = finish(station(recipe, url, cid, "rescuer", tmp_path / "runs", **lease))
+        assert rc == 0 and "slide 1 done" in out, err
+        final = sorted(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements"))
+    finally:
+        stalled.send_signal(signal.SIGCONT)
+    rc, out, err = finish(stalled)
+    assert rc == 0, err
+    assert "slide 1 passed to another station" in out, out
+    every_planned_pose_once(url, cid, 1)
+    assert sorted(rows(url, cid, "SELECT id, batch, film, idx, t_sim FROM measurements")) \
+        == final  # the stalled station neither added nor rewrote a row once the slide was done
 
 
 def test_a_recipe_without_slides_to_capture_is_refused_before_it_claims(url, tmp_path):

@@ -22,6 +22,9 @@ from labflow_fourpoint.bench import stations as lab  # noqa: E402
 from labflow_sim.realism import BenchConfig  # noqa: E402
 
 SLIDES, NAMES, KILLS, LEASE_S = 12, [f"robot-{n}" for n in range(1, 5)], 10, 2.0
+# Simulated seconds per wall second. Unpaced, a fast host measures a tiny slide's three poses
+# in well under a second, and no kill lands between its commits; paced, a pose takes ~1 s.
+TIME_SCALE = 20.0
 # A measurement's every value, its arrays by digest: what "not rewritten" compares.
 ROWS = ("SELECT m.id, m.batch, m.film, m.idx, m.x, m.y, m.yaw, m.status, m.valid, m.reason, "
         "m.fields, m.t_sim, m.session, (SELECT string_agg(a.name || ':' || md5(a.data), ',' "
@@ -62,16 +65,16 @@ def test_four_stations_killed_ten_times_finish_the_campaign_with_every_pose_once
     out = tmp_path / "runs"
 
     def start(name: str):
-        return lab.station(recipe, url, cid, name, out, lease_s=LEASE_S)
+        return lab.station(recipe, url, cid, name, out, time_scale=TIME_SCALE, lease_s=LEASE_S)
 
     procs = {name: start(name) for name in NAMES}
     rng = np.random.default_rng(22)
     # Each station is killed 2 or 3 times (10 in all), each a seeded moment after its process
     # claimed a slide: 0-6 s after the claim (starting, imaging, planning), or, for every
-    # other kill, 0-1 s after the slide's first measurement is committed (measuring).
+    # other kill, 0-0.5 s after the slide's first measurement is committed (measuring).
     kills = dict(zip(rng.permutation(NAMES), (3, 3, 2, 2), strict=True))
     measuring = iter(rng.permutation([True, False] * (KILLS // 2)))
-    plan = {name: [(m, rng.uniform(0.0, 1.0 if m else 6.0)) for m in
+    plan = {name: [(m, rng.uniform(0.0, 0.5 if m else 6.0)) for m in
                    (bool(next(measuring)) for _ in range(kills[name]))] for name in NAMES}
     before_kills: list[set[tuple]] = []
     at_kill: list[tuple[int, int]] = []

@@ -6,6 +6,18 @@ def tries(n: int) -> str:
     return f"{n} {'try' if n == 1 else 'tries'}"
 
 
+def first_problem(exc: Exception, where: str = "") -> str:
+    """``exc`` as one line: a pydantic ``ValidationError``'s first problem as ``field.path:
+    message`` (``where`` standing in for an empty path), anything else's first line."""
+    errors = getattr(exc, "errors", None)
+    if not callable(errors):
+        return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    first = errors()[0]
+    field = ".".join(str(part) for part in first.get("loc", ())) or where
+    message = str(first.get("msg", "")).removeprefix("Value error, ")
+    return f"{field}: {message}" if field else message
+
+
 class UsageError(Exception):
     """A problem with what the user asked for (bad input, an unreachable device...).
 

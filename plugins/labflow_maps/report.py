@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.protocols import Measurement
 
 
@@ -41,8 +41,7 @@ class ReportCommand:
             analyser = FilmMaps(value_field=args.value_field, trend_key=args.trend_key,
                                 sigma_mm=args.sigma_mm)
         except ValidationError as exc:
-            err = exc.errors()[0]
-            raise UsageError(f"report: {err['loc'][0]}: {err['msg']}") from None
+            raise UsageError(f"report: {first_problem(exc)}") from None
         data = load_run(args.dir, with_arrays=True)
         schema = (data.meta.get("schema") or {}).get("fields", {})
         if schema and args.value_field not in schema:

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 
 ACTIONS = ("home", "move", "where", "jog")
 
@@ -51,7 +51,7 @@ class MotionCommand:
         try:
             settings = MarlinParams(**params)
         except ValueError as exc:
-            raise UsageError(f"marlin settings: {_first_error(exc)}") from None
+            raise UsageError(f"marlin settings: {first_problem(exc)}") from None
         marlin = Marlin(**settings.model_dump())
         if args.action == "move":
             pose = _pose(args)
@@ -147,12 +147,3 @@ def _pose(args: argparse.Namespace) -> Any:
     from labflow.geometry import Pose
 
     return Pose(args.x, args.y, args.yaw)
-
-
-def _first_error(exc: ValueError) -> str:
-    errors = getattr(exc, "errors", None)
-    if callable(errors):
-        first = errors()[0]
-        where = ".".join(str(p) for p in first.get("loc", ()))
-        return f"{where}: {first.get('msg', '')}" if where else str(first.get("msg", ""))
-    return str(exc).splitlines()[0]

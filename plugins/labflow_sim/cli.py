@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.userfiles import output_dir
 
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
@@ -41,7 +41,7 @@ def sim_config(args: argparse.Namespace) -> Any:
         if updates:
             cfg = SimConfig.model_validate({**dict(cfg), **updates})
     except ValueError as exc:
-        raise UsageError(_one_line(exc)) from None
+        raise UsageError(first_problem(exc)) from None
     return cfg
 
 
@@ -54,19 +54,8 @@ def world(args: argparse.Namespace) -> tuple[Any, Any]:
     try:
         slide = Slide.generate(cfg.slide)
     except ValueError as exc:  # a layout the films cannot fit, a gap off the grid
-        raise UsageError(f"slide: {_one_line(exc)}") from None
+        raise UsageError(f"slide: {first_problem(exc)}") from None
     return slide, SimCamera(slide, cfg.camera, cfg.resolve_look(slide.config.seed))
-
-
-def _one_line(exc: Exception) -> str:
-    from pydantic import ValidationError
-
-    if isinstance(exc, ValidationError):
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        return f"{field}: {msg}" if field else msg
-    return str(exc).splitlines()[0]
 
 
 def _image_path(path: str | Path) -> Path:

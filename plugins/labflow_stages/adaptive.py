@@ -25,7 +25,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from labflow.checks import PluginRef
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.geometry import DEFAULT_RULES, ContactRules, Pose, check_contact
 from labflow.plugins import UnknownPluginError, instantiate, params_model
 from labflow.protocols import (
@@ -216,7 +216,5 @@ def _make(registry: Any, kind: str, name: str, params: dict[str, Any], what: str
 
 def _one_line(exc: Exception, name: str, what: str) -> UsageError:
     if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "options"
-        return UsageError(f"{what} '{name}': {where}: {first['msg']}")
+        return UsageError(f"{what} '{name}': {first_problem(exc, where='options')}")
     return UsageError(f"{what}: {exc}")

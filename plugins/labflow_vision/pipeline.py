@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.protocols import Film
 from labflow_vision.films import CROP_MM_PER_PX, CROP_PX, make_films
 from labflow_vision.layout import Assignment, assign
@@ -44,9 +44,7 @@ def make_segmenter(name: str = DEFAULT_SEGMENTER, params: dict | None = None) ->
     try:
         return instantiate(factory, dict(params or {}))
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field_name = ".".join(str(p) for p in err["loc"])
-        raise UsageError(f"segmenter '{name}': {field_name}: {err['msg']}") from None
+        raise UsageError(f"segmenter '{name}': {first_problem(exc)}") from None
 
 
 @dataclass

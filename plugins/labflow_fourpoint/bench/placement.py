@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.geometry import MaskRegion, PolygonRegion, Pose, Region
 from labflow.tables import format_table, write_json
 
@@ -302,8 +302,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, float]:
     try:
         BenchConfig.model_validate(out)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise UsageError(f"--bench-override {err['loc'][0]}: {err['msg']}") from None
+        raise UsageError(f"--bench-override {first_problem(exc)}") from None
     return out
 
 

@@ -24,9 +24,9 @@ import typing
 from dataclasses import dataclass
 from typing import Any, TypeGuard
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
-from labflow.plugins import KINDS, Registry, UnknownPluginError, get_registry
+from labflow.plugins import KINDS, Registry, UnknownPluginError, closest, get_registry
 from labflow.plugins import params_model as plugin_params_model
 from labflow.protocols import DeclaresAddresses
 from labflow.recipe import ADDRESS_REF, LoadedRecipe, address_hint, plugins_used, string_leaves
@@ -37,9 +37,13 @@ Path = tuple[str | int, ...]
 
 @dataclass(frozen=True)
 class PluginRef:
-    """Marks a ``Params`` field whose value names a registered plugin of ``kind``."""
+    """Marks a ``Params`` field whose value names a registered plugin of ``kind``.
+
+    ``options`` names the sibling field that holds that plugin's own params (a dict), so that
+    ``labflow check`` validates them against the plugin's ``Params`` too."""
 
     kind: str
+    options: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -79,23 +83,51 @@ def _check_plugin_refs(
         return
     for field_name, info in model.model_fields.items():
         key = info.alias or field_name
-        if key not in params:
-            continue
-        value, here = params[key], (*path, key)
         ref = next((m for m in info.metadata if isinstance(m, PluginRef)), None)
         if ref is not None:
-            for name, at in string_leaves(value, here):
+            for name, at in string_leaves(params.get(key), (*path, key)):
                 try:
                     registry.get(ref.kind, name)
                 except UnknownPluginError as exc:
                     raise loaded.error(at, str(exc)) from None
+            chosen = params.get(key, info.default)  # the default plugin may take options too
+            if ref.options is not None and ref.options in params and isinstance(chosen, str):
+                _check_options(loaded, registry, ref.kind, chosen, params[ref.options],
+                               (*path, ref.options))
             continue
+        if key not in params:
+            continue
+        value, here = params[key], (*path, key)
         for nested in _models_in(info.annotation):
             if isinstance(value, list):
                 for i, item in enumerate(value):
                     _check_plugin_refs(loaded, registry, nested, item, (*here, i))
             else:
                 _check_plugin_refs(loaded, registry, nested, value, here)
+
+
+def _check_options(loaded: LoadedRecipe, registry: Registry, kind: str, name: str,
+                   options: Any, path: Path) -> None:
+    """``options`` against the ``Params`` of plugin ``name``, if it declares them."""
+    model = plugin_params_model(registry.get(kind, name))
+    if model is None or not isinstance(options, dict):
+        return
+    if model.model_config.get("extra") != "allow":  # the factory would refuse what is left
+        unknown = sorted(set(map(str, options)) - _field_keys(model))
+        if unknown:
+            hint = closest(unknown[0], _field_keys(model))
+            raise loaded.error((*path, unknown[0]), f"{kind} '{name}' has no parameter "
+                               f"'{unknown[0]}'" + (f" (did you mean '{hint}'?)" if hint else ""))
+    try:
+        model.model_validate(options)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        message = str(first["msg"]).removeprefix("Value error, ")
+        raise loaded.error((*path, *first["loc"]), f"{kind} '{name}': {message}") from None
+
+
+def _field_keys(model: type[BaseModel]) -> set[str]:
+    return {info.alias or key for key, info in model.model_fields.items()}
 
 
 def _models_in(annotation: Any) -> list[type[BaseModel]]:

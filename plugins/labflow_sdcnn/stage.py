@@ -23,7 +23,7 @@ from labflow.checks import PluginRef
 
 class PredictPosesParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    predictor: Annotated[str, PluginRef("pose_predictor")] = Field(
+    predictor: Annotated[str, PluginRef("pose_predictor", options="options")] = Field(
         "sdcnn", description="a registered pose predictor")
     k: int = Field(3, ge=1, le=50, description="contacts per film")
     options: dict[str, Any] = Field(

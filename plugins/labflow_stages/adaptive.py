@@ -43,10 +43,10 @@ log = logging.getLogger("labflow.adaptive")
 
 class AdaptiveParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    policy: Annotated[str, PluginRef("contact_policy")] = Field(
+    policy: Annotated[str, PluginRef("contact_policy", options="options")] = Field(
         description="a registered contact policy")
     max_extra: int = Field(3, ge=1, le=20, description="extra contacts per film, at most")
-    predictor: Annotated[str, PluginRef("pose_predictor")] = Field(
+    predictor: Annotated[str, PluginRef("pose_predictor", options="predictor_options")] = Field(
         "sdcnn", description="places the extra contacts around those already on the film")
     predictor_options: dict[str, Any] = Field(
         default_factory=dict,

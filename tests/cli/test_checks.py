@@ -82,6 +82,40 @@ def test_an_unknown_film_source_of_the_hand_poses_stage_is_caught(tmp_path, caps
     assert "'sim-truth'" in err
 
 
+def test_a_misspelt_option_of_the_default_predictor_is_named_with_a_suggestion(tmp_path, capsys):
+    text = edited("options: {yaw_min_deg", "options: {probe_mmm: 1.2, yaw_min_deg")
+    err = check_error(tmp_path, text, capsys)
+    assert f":{line_of(text, 'probe_mmm')}:" in err
+    assert "pipeline[4].params.options.probe_mmm" in err
+    assert "pose_predictor 'sdcnn' has no parameter 'probe_mmm' (did you mean 'probe_mm'?)" in err
+
+
+def test_an_out_of_range_predictor_option_is_caught(tmp_path, capsys):
+    text = edited("options: {yaw_min_deg", "options: {probe_mm: -1, yaw_min_deg")
+    err = check_error(tmp_path, text, capsys)
+    assert "pipeline[4].params.options.probe_mm: pose_predictor 'sdcnn': " in err
+    assert "greater than 0" in err
+
+
+@pytest.mark.parametrize(("options", "field", "says"), [
+    ("{bogus: 1}", "options.bogus", "contact_policy 'disagreement' has no parameter 'bogus'"),
+    ("{sigmas: -2}", "options.sigmas", "contact_policy 'disagreement': "),
+])
+def test_a_bad_contact_policy_option_is_caught_before_the_run(tmp_path, capsys, options, field,
+                                                              says):
+    text = edited("{stage: measure}", "{stage: measure, params: {adaptive: "
+                  f"{{policy: disagreement, options: {options}}}}}}}")
+    err = check_error(tmp_path, text, capsys)
+    assert f"params.adaptive.{field}: " in err and says in err
+
+
+def test_a_bad_option_of_the_adaptive_predictor_is_caught(tmp_path, capsys):
+    text = edited("{stage: measure}", "{stage: measure, params: {adaptive: {policy: coverage, "
+                  "predictor_options: {probe_mm: 0}}}}")
+    err = check_error(tmp_path, text, capsys)
+    assert "params.adaptive.predictor_options.probe_mm: pose_predictor 'sdcnn': " in err
+
+
 def test_an_unknown_address_is_named_with_its_line_and_a_suggestion(tmp_path, capsys):
     text = edited("${lab.camera}", "${lab.camra}")
     err = check_error(tmp_path, text, capsys)

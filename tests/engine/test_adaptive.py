@@ -245,13 +245,16 @@ def test_a_film_left_undecided_by_a_kill_is_decided_on_resume_and_its_extras_mea
 
 @pytest.mark.parametrize("adaptive, message", [
     ("{policy: disagreement, options: {rel_sprad: 0.2}}",
-     "adaptive policy 'disagreement': rel_sprad: Extra inputs are not permitted"),
+     "pipeline[1].params.adaptive.options.rel_sprad: contact_policy 'disagreement' has no "
+     "parameter 'rel_sprad' (did you mean 'rel_spread'?)"),
     ("{policy: disagreement, predictor: refine, predictor_options: {step: 2}}",
-     "adaptive predictor 'refine': step: Extra inputs are not permitted"),
+     "pipeline[1].params.adaptive.predictor_options.step: pose_predictor 'refine' has no "
+     "parameter 'step' (did you mean 'steps'?)"),
 ])
-def test_a_bad_option_fails_the_run_in_one_line_before_any_contact(
+def test_a_bad_option_is_refused_in_one_line_before_anything_opens(
         run_recipe, small_demo, adaptive, message):
-    outcome, _ = run_recipe(small_demo(stages=STAGES % adaptive))
-    assert outcome.state is State.FAILED and outcome.summary["measurements"] == 0
-    assert outcome.error.endswith(message), outcome.error
-    assert "\n" not in outcome.error
+    # The recipe check (labflow check, and every run's load) knows each plugin's options.
+    with pytest.raises(RecipeError) as refused:
+        run_recipe(small_demo(stages=STAGES % adaptive))
+    assert str(refused.value).endswith(message), refused.value
+    assert "\n" not in str(refused.value)

@@ -32,6 +32,8 @@ def check_cost(cost: np.ndarray, max_nodes: int | None = None) -> np.ndarray:
 
 def check_symmetric(cost: np.ndarray) -> None:
     """Planners built on undirected edges (trees, matchings, TSP tours) need d_ij == d_ji."""
+    if np.array_equal(cost, cost.T):  # the usual case, and a fraction of allclose's time
+        return
     scale = max(float(np.abs(cost).max()), 1.0)
     if not np.allclose(cost, cost.T, rtol=0.0, atol=1e-9 * scale):
         raise ValueError("this planner needs a symmetric cost matrix (cost[i, j] == cost[j, i])")

@@ -109,13 +109,17 @@ class PlanStage:
             raise ValueError(f"the robot's start position is not finite: {start}")
         t0 = time.perf_counter()
         poses = np.array([start.as_list()] + [t.pose.as_list() for t in targets])
-        order = self.planner.plan(model.matrix(poses)) if targets else []
+        cost = model.matrix(poses)
+        order = self.planner.plan(cost) if targets else []
         compute = time.perf_counter() - t0
+
+        def length(metric: Metric) -> float:  # the planned-on metric's matrix is at hand
+            return path_length(cost if metric == model.metric else
+                               model.matrix_for(poses, metric), order)
+
         return Plan(
-            [targets[i] for i in order], start,
-            length_mm=path_length(model.matrix_for(poses, "mm"), order),
-            travel_s=path_length(model.matrix_for(poses, "time"), order),
-            compute_s=compute, films=films.films, batch=films.batch,
+            [targets[i] for i in order], start, length_mm=length("mm"),
+            travel_s=length("time"), compute_s=compute, films=films.films, batch=films.batch,
         )
 
     def replan(self, model: CostModel, here: Pose, targets: Sequence[Target]) -> list[Target]:

@@ -12,7 +12,12 @@ from labflow_planners.christofides import ChristofidesPlanner, min_weight_perfec
 from labflow_planners.costs import CostModel, path_length
 from labflow_planners.exact import solve_open_path
 from labflow_planners.genetic import GeneticPlanner
-from labflow_planners.greedy import NearestPlanner, NoisyDijkstraPlanner, greedy_walks
+from labflow_planners.greedy import (
+    NearestPlanner,
+    NoisyDijkstraPlanner,
+    greedy_path,
+    greedy_walks,
+)
 from labflow_planners.layouts import make_graph
 from labflow_planners.trees import prim
 
@@ -59,6 +64,16 @@ def test_noiseless_walks_are_the_nearest_neighbour_path(random_cost) -> None:
         left.remove(here)
         expect.append(here - 1)
     assert NearestPlanner().plan(cost) == expect == walks[0].tolist()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_greedy_path_is_the_noiseless_walk_ties_included(seed: int) -> None:
+    # Distances 1..3 on 25 nodes tie everywhere: both must take the lowest index among equals.
+    rng = np.random.default_rng(seed)
+    cost = rng.integers(1, 4, (26, 26)).astype(float)
+    assert greedy_path(cost) == greedy_walks(cost)[0].tolist()
+    asymmetric = CostModel().matrix(make_graph(seed, films=8).poses) + rng.random((25, 25))
+    assert greedy_path(asymmetric) == greedy_walks(asymmetric)[0].tolist()
 
 
 def test_noisy_dijkstra_keeps_its_best_walk_and_is_reproducible() -> None:

@@ -6,6 +6,7 @@ import fast_tsp
 import numpy as np
 import pytest
 
+from labflow_planners import tsp
 from labflow_planners.costs import CostModel, path_length
 from labflow_planners.exact import solve_open_path
 from labflow_planners.layouts import make_graph
@@ -89,3 +90,39 @@ def test_planner_matches_the_milp_on_a_slide() -> None:
     optimum = solve_open_path(cost, time_limit_s=60).length
     assert path_length(cost, TspPlanner().plan(cost)) <= optimum * 1.001
 
+
+
+def test_budget_is_capped_for_small_graphs_and_unchanged_from_134_nodes() -> None:
+    planner = TspPlanner()
+    budgets = [planner.budget(n) for n in range(1, 2001)]
+    assert all(a <= b for a, b in zip(budgets, budgets[1:], strict=False))  # never shrinks
+    assert planner.budget(105) == pytest.approx(0.015)  # 35 x 3: inside a 30 ms plan
+    assert planner.budget(30) == 0.010  # the floor
+    for n in (134, 288, 1152):  # larger graphs keep 20 ms x (n / 100)^1.5
+        assert planner.budget(n) == pytest.approx(0.020 * (n / 100) ** 1.5)
+    assert TspPlanner(time_limit_s=0.5).budget(105) == 0.5
+
+
+class FindTourSpy:
+    """fast-tsp's real solver, counting its calls."""
+
+    def __init__(self) -> None:
+        self.calls, self.real = 0, fast_tsp.find_tour
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return self.real(*args, **kwargs)
+
+
+@pytest.mark.parametrize(("cpu_per_read_s", "calls"), [(0.0, 2), (1.0, 1)])
+def test_a_starved_search_runs_once_more(monkeypatch, cpu_per_read_s: float, calls: int) -> None:
+    # The thread's CPU clock says how much of the budget the solver got: none (starved by a
+    # busy machine) asks for a second call, a whole second of it for one call only.
+    reads = iter(range(100))
+    monkeypatch.setattr(tsp.time, "thread_time", lambda: next(reads) * cpu_per_read_s)
+    spy = FindTourSpy()
+    monkeypatch.setattr(fast_tsp, "find_tour", spy)
+    cost = CostModel("mm").matrix(make_graph(3, films=10).poses)
+    order = TspPlanner(time_limit_s=0.01).plan(cost)
+    assert spy.calls == calls
+    assert sorted(order) == list(range(30))

@@ -86,9 +86,9 @@ def open_path_from_tour(tour: list[int], dummy: int) -> list[int] | None:
 
 
 # The budget: 20 ms x (n / 100)^1.5, at least 10 ms, and for small graphs at most
-# 15 ms x (n / 105)^3. The cap meets the main curve at 134 nodes, so larger graphs keep it.
+# 18 ms x (n / 105)^3. The cap meets the main curve at 119 nodes, so larger graphs keep it.
 BUDGET_S, BUDGET_FLOOR_S = 0.020, 0.010
-SMALL_BUDGET_S, SMALL_NODES = 0.015, 105
+SMALL_BUDGET_S, SMALL_NODES = 0.018, 105
 # fast-tsp's budget is wall-clock time. On a busy machine the thread can be off the CPU for
 # nearly all of it, and the solver then returns little more than its starting tour: a call
 # that got less than this share of its budget in CPU time is run once more.
@@ -101,7 +101,7 @@ class TspPlanner:
     class Params(PlannerParams):
         time_limit_s: float | None = Field(
             None, gt=0, description="solver budget per plan; None: 20 ms x (n / 100)^1.5, "
-            "at least 10 ms, at most 15 ms x (n / 105)^3")
+            "at least 10 ms, at most 18 ms x (n / 105)^3")
 
     max_nodes = 5_000
 
@@ -110,9 +110,9 @@ class TspPlanner:
 
     def budget(self, n: int) -> float:
         """Seconds of search. Local search needs more than linear time to settle as n grows
-        (~0.8 s for 384 x 3), but on 35 x 3 its paths are as good after 15 ms of CPU as
-        after 21 ms (docs/benchmarks.md), so small graphs are capped: a 35 x 3 plan then
-        fits in 30 ms."""
+        (~0.8 s for 384 x 3), but on 35 x 3 it gains little past 15 ms of CPU
+        (docs/benchmarks.md), so small graphs are capped: 18 ms at 35 x 3, which leaves a
+        plan room within 30 ms for a busy machine's delays."""
         if self.params.time_limit_s:
             return self.params.time_limit_s
         grown = BUDGET_S * (n / 100) ** 1.5

@@ -92,13 +92,14 @@ def test_planner_matches_the_milp_on_a_slide() -> None:
 
 
 
-def test_budget_is_capped_for_small_graphs_and_unchanged_from_134_nodes() -> None:
+def test_budget_is_capped_for_small_graphs_and_unchanged_from_119_nodes() -> None:
     planner = TspPlanner()
     budgets = [planner.budget(n) for n in range(1, 2001)]
     assert all(a <= b for a, b in zip(budgets, budgets[1:], strict=False))  # never shrinks
-    assert planner.budget(105) == pytest.approx(0.015)  # 35 x 3: inside a 30 ms plan
+    assert planner.budget(105) == pytest.approx(0.018)  # 35 x 3: inside a 30 ms plan
+    assert planner.budget(118) < 0.020 * 1.18**1.5  # still capped
     assert planner.budget(30) == 0.010  # the floor
-    for n in (134, 288, 1152):  # larger graphs keep 20 ms x (n / 100)^1.5
+    for n in (119, 288, 1152):  # larger graphs keep 20 ms x (n / 100)^1.5
         assert planner.budget(n) == pytest.approx(0.020 * (n / 100) ** 1.5)
     assert TspPlanner(time_limit_s=0.5).budget(105) == 0.5
 

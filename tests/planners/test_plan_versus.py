@@ -1,4 +1,4 @@
-"""The side-by-side planner comparison: its cache of optima, and one tiny run end to end."""
+"""The side-by-side planner comparison (its cache of optima, a tiny run) and the budget bins."""
 
 from __future__ import annotations
 
@@ -40,3 +40,12 @@ def test_the_same_tree_against_itself(tmp_path, capsys) -> None:
     for row in rows.values():
         assert row[-1] == "6/6"  # 10 nodes: fast-tsp is exact, both trees find every optimum
     assert "head / base, ms per path" in out
+
+
+def test_budget_bins_every_call_by_its_cpu_time(capsys) -> None:
+    from labflow_planners.bench import budget
+
+    assert budget.main(["--budgets-ms", "1,2", "--repeats", "1"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()
+            if line[:1].isdigit()]
+    assert rows and sum(int(r[1]) for r in rows) == 2 * 135  # each slide once per budget

@@ -108,6 +108,15 @@ class Tree:
         self.proc.wait()
 
 
+def slides(grid: int, scattered: int, films: int, k: int) -> dict[str, Any]:
+    """The benchmark's generated slides by key, e.g. ``grid-0-35x3``, seeded 0, 1, ..."""
+    from labflow_planners.layouts import make_graph
+
+    return {f"{layout}-{seed}-{films}x{k}": make_graph(seed, films, k, layout)
+            for layout, count in (("grid", grid), ("scattered", scattered))
+            for seed in range(count)}
+
+
 def optima(graphs: dict[str, Any], cache: Path | None, milp_s: float) -> dict[str, float | None]:
     """Proven optimum per graph key (None where the MILP ran out of time), cached in a file
     with a digest of each graph's poses, so that a changed generator is solved afresh.
@@ -186,12 +195,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from labflow.tables import format_table
     from labflow_planners.costs import CostModel, path_length
-    from labflow_planners.layouts import make_graph
-
-    graphs = {f"{layout}-{seed}-{args.films}x{args.k}": make_graph(seed, args.films, args.k,
-                                                                    layout)
-              for layout, count in (("grid", args.graphs), ("scattered", args.scattered))
-              for seed in range(count)}
+    graphs = slides(args.graphs, args.scattered, args.films, args.k)
     opt = optima(graphs, args.optima, args.milp_s)
     params = json.loads(args.params)
     head_params = json.loads(args.head_params) if args.head_params else params

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 from labflow.kinematics import AxisLimits, MotionModel, PivotArm
 from labflow_planners.costs import METRICS, CostModel, path_length
 from labflow_planners.graph import Graph, load_graph
@@ -46,9 +46,7 @@ def make_planner(name: str, params: dict[str, Any] | None = None) -> Any:
             model.model_validate(params)  # names the bad key, unlike a TypeError
         return factory(**params)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "params"
-        raise UsageError(f"planner '{name}': {field}: {err['msg']}") from None
+        raise UsageError(f"planner '{name}': {first_problem(exc, where='params')}") from None
     except TypeError as exc:
         raise UsageError(f"planner '{name}': {exc}") from None
 

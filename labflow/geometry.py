@@ -211,11 +211,21 @@ def exact_edt(binary: np.ndarray) -> np.ndarray:
     ~1e-4, far below 0.5) and the float64 root is then bit-for-bit reproducible and equal to
     SciPy's.
     """
+    return _exact_root(_transform(np.ascontiguousarray(binary, np.uint8)))
+
+
+def _transform(binary: np.ndarray) -> np.ndarray:
+    """OpenCV's exact transform of a contiguous uint8 image (float32, see :func:`exact_edt`)."""
     import cv2
 
-    d = cv2.distanceTransform(np.ascontiguousarray(binary, np.uint8), cv2.DIST_L2,
-                              cv2.DIST_MASK_PRECISE)
-    return np.sqrt(np.rint(np.square(d, dtype=np.float64)))
+    return cv2.distanceTransform(binary, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def _exact_root(dist: np.ndarray) -> np.ndarray:
+    """float32 pixel distances made exact in float64 (see :func:`exact_edt`), a new array."""
+    out = np.square(dist, dtype=np.float64)
+    np.rint(out, out=out)
+    return np.sqrt(out, out=out)
 
 
 def sample_bilinear_grid(
@@ -229,8 +239,10 @@ def sample_bilinear_grid(
     h, w = raster.shape
     x0, fx, off_x = _cells((np.asarray(xs, float) - frame.origin[0]) / frame.mm_per_px, w)
     y0, fy, off_y = _cells((np.asarray(ys, float) - frame.origin[1]) / frame.mm_per_px, h)
-    r, c = y0[:, None], x0[None, :]
-    val = _mix(raster[r, c], raster[r, c + 1], raster[r + 1, c], raster[r + 1, c + 1],
+    # Flat gathers: several times cheaper than indexing the raster by row and column arrays.
+    flat = np.ascontiguousarray(raster).ravel()
+    i = (y0 * w)[:, None] + x0[None, :]
+    val = _mix(flat.take(i), flat.take(i + 1), flat.take(i + w), flat.take(i + w + 1),
                fx[None, :], fy[:, None])
     return np.where(off_x[None, :] | off_y[:, None], outside, val)
 
@@ -248,14 +260,29 @@ class MaskRegion:
             raise ValueError("a mask region needs a 2-D mask")
         self.mask = m
         self.frame = frame or PixelFrame()
-        # Pad so pixels on the array border count as next to the outside.
-        padded = np.pad(m, 1).view(np.uint8)
-        # Each transform is zero on the other side, so the signed field is their difference,
-        # shifted half a pixel towards the edge. An empty mask is far outside everywhere.
-        outside = exact_edt(1 - padded) if m.any() else np.full(padded.shape, 1e9)
-        sdf = exact_edt(padded) - outside
-        sdf += np.where(padded != 0, -0.5, 0.5)
-        self._sdf = np.ascontiguousarray(sdf[1:-1, 1:-1])  # sampled flat: keep it contiguous
+        # The signed field: the distance to the other side, shifted half a pixel towards the
+        # edge, positive inside. An empty mask is far outside everywhere.
+        if m.any():
+            import cv2
+
+            def ringed(img: np.ndarray, value: int) -> np.ndarray:
+                # A one-pixel ring, so pixels on the array border count as next to the outside.
+                return cv2.copyMakeBorder(img, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=value)
+
+            pixels = m.view(np.uint8)
+            dist = _transform(ringed(1 - pixels, 1))[1:-1, 1:-1].copy()
+            # Inside, the nearest outside pixel lies within the mask's box and the ring around
+            # it, so the (costly) transform runs on that box alone. Each transform is zero on
+            # the other side, so their sum holds both distances.
+            x, y, w, h = cv2.boundingRect(pixels)
+            dist[y : y + h, x : x + w] += _transform(ringed(pixels[y : y + h, x : x + w],
+                                                            0))[1:-1, 1:-1]
+            sdf = _exact_root(dist)
+            sdf -= 0.5
+            np.negative(sdf, out=sdf, where=~m)
+        else:
+            sdf = np.full(m.shape, 0.5 - 1e9)
+        self._sdf = sdf  # contiguous: it is sampled flat
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
         """Signed distance (frame units, positive inside) at points (..., 2) in the frame."""
@@ -268,11 +295,21 @@ class MaskRegion:
         )
 
     def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        length_px = float(np.linalg.norm(b - a)) / self.frame.mm_per_px
-        n = max(2, int(math.ceil(length_px * 4)) + 1)
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        return float(np.min(self.signed_distance(a + t * (b - a))))
+        return float(self.clearances(np.asarray(a, float)[None], np.asarray(b, float)[None])[0])
+
+    def clearances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """:meth:`clearance` of each segment ``a[i] b[i]`` (arrays (n, 2)), in one pass."""
+        a, b = np.asarray(a, float).reshape(-1, 2), np.asarray(b, float).reshape(-1, 2)
+        step = b - a
+        length_px = np.linalg.norm(step, axis=-1) / self.frame.mm_per_px
+        counts = np.maximum(2, np.ceil(length_px * 4).astype(np.intp) + 1)
+        out = np.empty(len(a))
+        for n in np.unique(counts):  # one group for segments of one length, as contacts are
+            rows = np.flatnonzero(counts == n)
+            t = np.linspace(0.0, 1.0, int(n))[None, :, None]
+            pts = a[rows, None, :] + t * step[rows, None, :]
+            out[rows] = self.signed_distance(pts).min(axis=1)
+        return out
 
     def area(self) -> float:
         return float(self.mask.sum()) * self.frame.mm_per_px**2
@@ -326,15 +363,48 @@ class Verdict:
         return self.ok
 
 
-def _closest_too_near(
-    a: np.ndarray, b: np.ndarray, others: Sequence[Pose], rules: ContactRules
-) -> tuple[int, float] | None:
-    """The first of ``others`` closer to segment ``ab`` than the separation rule, and its gap."""
-    ends = [o.endpoints(rules.contact_length) for o in others]
-    starts, stops = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
-    gaps = segment_distance(a, b, starts, stops)
-    close = np.flatnonzero(gaps < rules.min_separation - _EPS)
-    return (int(close[0]), float(gaps[close[0]])) if len(close) else None
+def _endpoints(poses: Sequence[Pose], length: float) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Pose.endpoints` of many poses as two (n, 2) arrays, the same arithmetic element
+    for element (so the same values); NaN for a pose that is not finite."""
+    mid = np.full((len(poses), 2), np.nan)
+    unit = np.full((len(poses), 2), np.nan)
+    for i, p in enumerate(poses):
+        if p.is_finite():
+            t = math.radians(p.theta_deg)
+            mid[i], unit[i] = (p.x, p.y), (math.cos(t), math.sin(t))
+    half = 0.5 * length * unit
+    return mid - half, mid + half
+
+
+def _shape_reason(pose: Pose, rules: ContactRules) -> str | None:
+    """Why the pose fails before any geometry (not finite, yaw out of range), or None."""
+    if not pose.is_finite():
+        return "pose is not finite"
+    lo, hi = rules.yaw_min_deg, rules.yaw_max_deg
+    if not (lo - _EPS <= pose.theta_deg <= hi + _EPS):
+        return f"yaw {pose.theta_deg:.1f} deg outside [{lo:g}, {hi:g}]"
+    return None
+
+
+def _edge_reason(clear: float, rules: ContactRules) -> str | None:
+    if clear < 0:
+        return "contact leaves the film"
+    if clear < rules.edge_clearance - _EPS:
+        return f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})"
+    return None
+
+
+def _near_reason(gaps: Sequence[float], name: str, rules: ContactRules) -> str | None:
+    """Why the contact is too close to the first of a group (its ``gaps`` to each), or None."""
+    for i, gap in enumerate(gaps):
+        if gap < rules.min_separation - _EPS:
+            return f"contact {gap:.3g} from {name} {i} (needs {rules.min_separation:g})"
+    return None
+
+
+def _gaps(a: np.ndarray, b: np.ndarray, others: Sequence[Pose], rules: ContactRules) -> list[float]:
+    starts, stops = _endpoints(others, rules.contact_length)
+    return segment_distance(a, b, starts, stops).tolist()
 
 
 def check_contact(
@@ -351,25 +421,14 @@ def check_contact(
     as it clears ``others``; a failure names which. ``pose``, ``region`` and ``rules`` must
     share one length unit (see :meth:`ContactRules.in_units`).
     """
-    if not pose.is_finite():
-        return Verdict(False, "pose is not finite")
-    lo, hi = rules.yaw_min_deg, rules.yaw_max_deg
-    if not (lo - _EPS <= pose.theta_deg <= hi + _EPS):
-        return Verdict(False, f"yaw {pose.theta_deg:.1f} deg outside [{lo:g}, {hi:g}]")
-    a, b = pose.endpoints(rules.contact_length)
-    clear = region.clearance(a, b)
-    if clear < 0:
-        return Verdict(False, "contact leaves the film")
-    if clear < rules.edge_clearance - _EPS:
-        return Verdict(False, f"contact {clear:.3g} from the edge (needs {rules.edge_clearance:g})")
+    reason = _shape_reason(pose, rules)
+    if reason is None:
+        a, b = pose.endpoints(rules.contact_length)
+        reason = _edge_reason(region.clearance(a, b), rules)
     for group, name in ((fixed, "fixed contact"), (others, "contact")):
-        near = _closest_too_near(a, b, group, rules) if group else None
-        if near:
-            return Verdict(
-                False, f"contact {near[1]:.3g} from {name} {near[0]} "
-                f"(needs {rules.min_separation:g})"
-            )
-    return Verdict(True)
+        if reason is None and group:
+            reason = _near_reason(_gaps(a, b, group, rules), name, rules)
+    return Verdict(reason is None, reason or "")
 
 
 def check_contacts(
@@ -384,11 +443,54 @@ def check_contacts(
     ``fixed`` are contacts already on the film: every pose must clear them too; they are not
     judged themselves and get no verdict.
     """
-    accepted: list[Pose] = []
-    verdicts = []
-    for pose in poses:
-        verdict = check_contact(pose, region, accepted, rules, fixed=fixed)
-        if verdict:
-            accepted.append(pose)
-        verdicts.append(verdict)
-    return verdicts
+    return check_films([(poses, region)], rules, [fixed])[0]
+
+
+def check_films(
+    films: Sequence[tuple[Sequence[Pose], Region]],
+    rules: ContactRules = DEFAULT_RULES,
+    fixed: Sequence[Sequence[Pose]] | None = None,
+) -> list[list[Verdict]]:
+    """:func:`check_contacts` of several films (their poses and region), with ``fixed[i]``
+    on film ``i``: the same verdicts, each film's geometry in one vectorised pass and every
+    film's contact gaps in one (a batch of k-contact films costs a few calls, not k per film).
+    """
+    fixed = fixed if fixed is not None else [()] * len(films)
+    everyone = [[*poses, *held] for (poses, _), held in zip(films, fixed, strict=True)]
+    starts, stops = _endpoints([p for group in everyone for p in group], rules.contact_length)
+    first = np.cumsum([0] + [len(group) for group in everyone]).tolist()
+    # Every gap a film's check can ask for: each pose against its earlier poses and the fixed.
+    pairs = [(first[i] + j, first[i] + m)
+             for i, ((poses, _), group) in enumerate(zip(films, everyone, strict=True))
+             for j in range(len(poses)) for m in range(len(group)) if m < j or m >= len(poses)]
+    gap: dict[tuple[int, int], float] = {}
+    if pairs:
+        one, two = np.array(pairs).T
+        gap = dict(zip(pairs, segment_distance(starts[one], stops[one], starts[two],
+                                               stops[two]).tolist(), strict=True))
+    out = []
+    for (poses, region), held, at in zip(films, fixed, first[:-1], strict=True):
+        k = len(poses)
+        a, b = starts[at : at + k], stops[at : at + k]
+        reasons = [_shape_reason(p, rules) for p in poses]
+        judged = [j for j in range(k) if reasons[j] is None]
+        if judged:
+            many = getattr(region, "clearances", None)
+            clear = (many(a[judged], b[judged]).tolist() if many is not None
+                     else [region.clearance(a[j], b[j]) for j in judged])
+            for j, c in zip(judged, clear, strict=True):
+                reasons[j] = _edge_reason(c, rules)
+        accepted: list[int] = []
+        verdicts = []
+        for j in range(k):
+            reason = reasons[j]
+            if reason is None and held:
+                reason = _near_reason([gap[at + j, at + k + f] for f in range(len(held))],
+                                      "fixed contact", rules)
+            if reason is None and accepted:
+                reason = _near_reason([gap[at + j, at + m] for m in accepted], "contact", rules)
+            if reason is None:
+                accepted.append(j)
+            verdicts.append(Verdict(reason is None, reason or ""))
+        out.append(verdicts)
+    return out

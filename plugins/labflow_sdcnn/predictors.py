@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from labflow.errors import UsageError
-from labflow.geometry import ContactRules, Pose
+from labflow.geometry import ContactRules, Pose, Verdict, check_films
 
 from .framing import GRID, Framed, film_region, frame_mask
 from .params import MODEL_MM_PER_PX, PaperParams, RandomSearchParams, RefineParams, SdcnnParams
@@ -139,23 +139,26 @@ class BasePredictor:
                 raise UsageError(f"a film mask must be 2-D, got shape {m.shape}")
             regions.append(film_region(m))  # the core check's region, built once per film
             framed.append(frame_mask(m, self.mm_per_px, self.rules, regions[-1]))
-        present = [(f, obstacles) for f, obstacles in zip(framed, held, strict=True)
-                   if f is not None]
-        films = [f for f, _ in present]
+        # The films present: their framing, region and fixed contacts.
+        present = [(f, region, obstacles) for f, region, obstacles
+                   in zip(framed, regions, held, strict=True) if f is not None]
+        films = [f for f, _, _ in present]
         canon: np.ndarray = np.zeros((0, k, 3))
         if present and fixed is None:
             canon = self.propose(films, k)
         elif present:
             canon = self.propose_around(films, k, [f.to_canonical_poses(obstacles)
-                                                   for f, obstacles in present])
-        proposals = iter(canon)
-        out = []
-        for f, region, obstacles in zip(framed, regions, held, strict=True):
-            if f is None:
-                out.append(FilmPrediction([], [], ["mask holds no film: no poses"]))
-                continue
-            out.append(self._finish(f, region, next(proposals), k, obstacles))
-        return out
+                                                   for f, _, obstacles in present])
+        raw = [self._raw(f, c) for f, c in zip(films, canon, strict=True)]
+        # The core check of every raw pose in one batch: the repair keeps those that pass.
+        checked = check_films([(poses, region) for poses, (_, region, _)
+                               in zip(raw, present, strict=True)],
+                              self.px_rules, [obstacles for *_, obstacles in present])
+        done = iter([self._finish(f, region, poses, obstacles, k, verdicts)
+                     for (f, region, obstacles), poses, verdicts
+                     in zip(present, raw, checked, strict=True)])
+        return [next(done) if f is not None
+                else FilmPrediction([], [], ["mask holds no film: no poses"]) for f in framed]
 
     def predict(
         self, masks: Sequence[np.ndarray], k: int,
@@ -168,8 +171,18 @@ class BasePredictor:
                 warnings.warn(f"film {i}: {note}", PoseWarning, stacklevel=2)
         return [r.poses for r in results]
 
-    def _finish(self, f: Framed, region, canon: np.ndarray, k: int,
-                fixed: Sequence[Pose] = ()) -> FilmPrediction:
+    @staticmethod
+    def _raw(f: Framed, canon: np.ndarray) -> list[Pose]:
+        """A film's proposals (canonical) in its mask's pixels; NaN for a non-finite one."""
+        finite = np.isfinite(canon).all(1)
+        xy = f.to_input(np.nan_to_num(canon[:, :2]))
+        return [
+            Pose(float(x), float(y), float(t)) if ok else Pose(float("nan"), 0.0, 0.0)
+            for (x, y), t, ok in zip(xy, canon[:, 2], finite, strict=True)
+        ]
+
+    def _finish(self, f: Framed, region, raw: list[Pose], fixed: Sequence[Pose], k: int,
+                checked: Sequence[Verdict]) -> FilmPrediction:
         notes = []
         if f.components > 1:
             notes.append(f"mask holds {f.components} separate regions: framed on the largest")
@@ -179,15 +192,10 @@ class BasePredictor:
             if region.clearance(*pose.endpoints(self.px_rules.contact_length)) < 0:
                 notes.append(f"fixed contact {j} leaves this film: new contacts still keep "
                              "clear of it")
-        finite = np.isfinite(canon).all(1)
-        xy = f.to_input(np.nan_to_num(canon[:, :2]))
-        raw = [
-            Pose(float(x), float(y), float(t)) if ok else Pose(float("nan"), 0.0, 0.0)
-            for (x, y), t, ok in zip(xy, canon[:, 2], finite, strict=True)
-        ]
-        if not finite.all():
-            notes.append(f"{int((~finite).sum())} proposed pose(s) were not finite: replaced")
-        poses = repair(raw, region, self.px_rules, fixed=fixed)
+        lost = sum(not p.is_finite() for p in raw)
+        if lost:
+            notes.append(f"{lost} proposed pose(s) were not finite: replaced")
+        poses = repair(raw, region, self.px_rules, fixed=fixed, checked=checked)
         if len(poses) < k:
             area = f.area_px * self.mm_per_px**2
             beside = f" beside {len(fixed)} fixed" if fixed else ""

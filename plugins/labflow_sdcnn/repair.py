@@ -12,7 +12,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from labflow.geometry import ContactRules, MaskRegion, Pose, check_contact, segment_distance
+from labflow.geometry import (
+    ContactRules,
+    MaskRegion,
+    Pose,
+    Verdict,
+    check_contact,
+    segment_distance,
+)
 
 MAX_CHECKS = 40  # core checks tried per contact before it is given up
 _SAMPLES = 7  # points per candidate segment for the ranking pre-filter
@@ -68,6 +75,7 @@ def repair(
     rules: ContactRules,
     target: Pose | None = None,
     fixed: Sequence[Pose] = (),
+    checked: Sequence[Verdict] | None = None,
 ) -> list[Pose]:
     """Contacts that all pass the core check, in order; each invalid one is moved to the
     nearest passing pose (tip displacement), or dropped when none passes.
@@ -79,8 +87,15 @@ def repair(
     (if given) instead, else the deepest candidates are tried. When nothing near passes, a
     finer grid is searched deepest first: on a film with barely room for a contact, the few
     poses that fit lie between the coarse grid's. The result may hold fewer poses than given.
+
+    ``checked``: the verdicts of :func:`~labflow.geometry.check_contacts` on ``poses`` with
+    ``fixed``, if already made (the predictors check a whole batch at once): the poses before
+    the first failure are kept as they stand.
     """
-    accepted: list[Pose] = list(fixed)
+    passed = 0
+    while checked is not None and passed < len(poses) and checked[passed]:
+        passed += 1
+    accepted: list[Pose] = [*fixed, *poses[:passed]]
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
     # The fine search ranks by depth alone, so with the same accepted contacts it would find
@@ -88,7 +103,7 @@ def repair(
     fine_failed_at: int | None = None
     step = max(1.0, rules.min_separation / 2)
     tip = 0.5 * rules.contact_length * math.pi / 180.0  # tip travel per degree of yaw
-    for pose in poses:
+    for pose in poses[passed:]:
         if pose.is_finite() and check_contact(pose, region, accepted, rules):
             accepted.append(pose)
             continue

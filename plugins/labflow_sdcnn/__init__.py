@@ -10,12 +10,22 @@ and the supervised baselines ``mse``, ``mae``, ``huber``, ``poisson``, ``wing``,
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
 from labflow import hookimpl
 
 from .params import PaperParams, RandomSearchParams, RefineParams, SdcnnParams
+
+# Torch's OpenMP threads spin while they wait for each other, and on a loaded machine the
+# spinning one holds the core the other needs: on the shared 2-core host, two threads ran the
+# network several times slower than one (docs/benchmarks.md, "Pose predictors"). Waiting
+# asleep costs microseconds per layer when the machine is quiet. OpenMP reads the policy once,
+# when torch loads, so it is set here, before any predictor imports torch; a value already in
+# the environment wins, and ``OMP_POLICY_DEFAULTED`` says whether this module set it.
+OMP_POLICY_DEFAULTED = "OMP_WAIT_POLICY" not in os.environ
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _lazy(class_name: str, params: type, **fixed: Any) -> Callable[..., Any]:

@@ -11,6 +11,7 @@ valid poses are printed beside the measured ones.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import warnings
 
@@ -153,8 +154,9 @@ def _run(args: argparse.Namespace) -> int:
         rows.append([f"random-search N={args.reference} (ref)", "", "", "", "",
                      _fmt(ref_cov), "1", "", "", ""])
     mix = f"{args.mix} ({args.slide_preset})" if args.mix == SIM_SLIDE else args.mix
+    wait = os.environ.get("OMP_WAIT_POLICY", "default")
     print(f"{args.trials} trial(s) x {args.films} {mix} films, k={args.k}, "
-          f"{args.threads} torch thread(s)")
+          f"{args.threads} torch thread(s), OpenMP wait policy {wait}")
     print(format_table(header, rows))
     # Trials hold equal film counts, so the mean of the per-trial rates is the pooled rate.
     print("films holding all k valid contacts, over every trial: " + ", ".join(

@@ -26,13 +26,13 @@ HERE = Path(__file__).resolve().parents[3]  # this checkout's root
 
 def worker(args: argparse.Namespace) -> int:
     """Run in the tree on PYTHONPATH: time the predictor and dump its poses as JSON."""
-    import torch
-
-    from labflow_sdcnn.bench.poses import SIM_SLIDE, sim_slide_masks
+    # The tree's package before torch: it may set the environment torch reads as it loads.
+    from labflow_sdcnn.bench.poses import SIM_SLIDE, sim_slide_masks  # noqa: I001
     from labflow_sdcnn.commands import make_predictor
     from labflow_sdcnn.metrics import time_per_film
     from labflow_sdcnn.predictors import PoseWarning
     from labflow_sdcnn.shapes import HELD_OUT_SEED, MIXES, make_films
+    import torch
 
     warnings.simplefilter("ignore", PoseWarning)
     torch.set_num_threads(args.threads)
@@ -54,6 +54,10 @@ def worker(args: argparse.Namespace) -> int:
 
 def run_tree(tree: Path, args: argparse.Namespace, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=f"{tree}{os.pathsep}{tree / 'plugins'}")
+    import labflow_sdcnn
+
+    if labflow_sdcnn.OMP_POLICY_DEFAULTED:  # this process's default: each tree sets its own
+        env.pop("OMP_WAIT_POLICY", None)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out),
            "--mix", args.mix, "--films", str(args.films), "--k", str(args.k),
            "--seed", str(args.seed), "--threads", str(args.threads),

@@ -295,21 +295,26 @@ class MaskRegion:
         )
 
     def clearance(self, a: np.ndarray, b: np.ndarray) -> float:
-        return float(self.clearances(np.asarray(a, float)[None], np.asarray(b, float)[None])[0])
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        step = b - a
+        t = np.linspace(0.0, 1.0, int(self._reads(step)))[:, None]
+        return float(np.min(self.signed_distance(a + t * step)))
 
     def clearances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """:meth:`clearance` of each segment ``a[i] b[i]`` (arrays (n, 2)), in one pass."""
         a, b = np.asarray(a, float).reshape(-1, 2), np.asarray(b, float).reshape(-1, 2)
         step = b - a
-        length_px = np.linalg.norm(step, axis=-1) / self.frame.mm_per_px
-        counts = np.maximum(2, np.ceil(length_px * 4).astype(np.intp) + 1)
-        out = np.empty(len(a))
-        for n in np.unique(counts):  # one group for segments of one length, as contacts are
-            rows = np.flatnonzero(counts == n)
-            t = np.linspace(0.0, 1.0, int(n))[None, :, None]
-            pts = a[rows, None, :] + t * step[rows, None, :]
-            out[rows] = self.signed_distance(pts).min(axis=1)
-        return out
+        counts = self._reads(step).tolist()
+        if len(set(counts)) != 1:  # segments of several lengths: one at a time
+            return np.array([self.clearance(a[i], b[i]) for i in range(len(a))])
+        t = np.linspace(0.0, 1.0, counts[0])[None, :, None]
+        return self.signed_distance(a[:, None, :] + t * step[:, None, :]).min(axis=1)
+
+    def _reads(self, step: np.ndarray) -> np.ndarray:
+        """Points read along segments ``step`` (..., 2) long: four per pixel, both ends."""
+        length_px = np.sqrt(step[..., 0] * step[..., 0] + step[..., 1] * step[..., 1]) / (
+            self.frame.mm_per_px)
+        return np.maximum(2, np.ceil(length_px * 4).astype(np.intp) + 1)
 
     def area(self) -> float:
         return float(self.mask.sum()) * self.frame.mm_per_px**2

@@ -23,6 +23,7 @@ from labflow.geometry import (
 
 MAX_CHECKS = 40  # core checks tried per contact before it is given up
 _SAMPLES = 7  # points per candidate segment for the ranking pre-filter
+_ENDS_FIRST = (0, 6, 1, 5, 2, 4, 3)  # the order they are read in
 
 
 def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: float):
@@ -41,10 +42,16 @@ def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: 
     t = np.radians(cand[:, 2])
     direction = np.column_stack([np.cos(t), np.sin(t)])
     along = np.linspace(-0.5, 0.5, _SAMPLES) * rules.contact_length
-    samples = cand[:, None, :2] + along[None, :, None] * direction[:, None, :]
-    clear = region.signed_distance(samples).min(1)
-    ok = clear >= rules.edge_clearance
-    return np.column_stack([cand[ok], clear[ok]])
+    # A candidate's clearance is the least of its points' signed distances. On a small film
+    # most candidates fail at an end, so the ends are read first and only the survivors read
+    # on: the same clearance for every candidate that passes, for a fraction of the reads.
+    clear = np.full(len(cand), np.inf)
+    alive = np.arange(len(cand))
+    for j in _ENDS_FIRST:
+        d = region.signed_distance(cand[alive, :2] + along[j] * direction[alive])
+        clear[alive] = np.minimum(clear[alive], d)
+        alive = alive[d >= rules.edge_clearance]
+    return np.column_stack([cand[alive], clear[alive]])
 
 
 def _far_enough(cand: np.ndarray, accepted: Sequence[Pose], rules: ContactRules) -> np.ndarray:

@@ -12,10 +12,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from labflow.geometry import ContactRules, MaskRegion, Pose, check_contact, segment_distance
+from labflow.geometry import (
+    ContactRules,
+    MaskRegion,
+    Pose,
+    Verdict,
+    check_contact,
+    segment_distance,
+)
 
 MAX_CHECKS = 40  # core checks tried per contact before it is given up
 _SAMPLES = 7  # points per candidate segment for the ranking pre-filter
+_ENDS_FIRST = (0, 6, 1, 5, 2, 4, 3)  # the order they are read in
 
 
 def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: float):
@@ -34,10 +42,16 @@ def _candidates(region: MaskRegion, rules: ContactRules, step: float, yaw_step: 
     t = np.radians(cand[:, 2])
     direction = np.column_stack([np.cos(t), np.sin(t)])
     along = np.linspace(-0.5, 0.5, _SAMPLES) * rules.contact_length
-    samples = cand[:, None, :2] + along[None, :, None] * direction[:, None, :]
-    clear = region.signed_distance(samples).min(1)
-    ok = clear >= rules.edge_clearance
-    return np.column_stack([cand[ok], clear[ok]])
+    # A candidate's clearance is the least of its points' signed distances. On a small film
+    # most candidates fail at an end, so the ends are read first and only the survivors read
+    # on: the same clearance for every candidate that passes, for a fraction of the reads.
+    clear = np.full(len(cand), np.inf)
+    alive = np.arange(len(cand))
+    for j in _ENDS_FIRST:
+        d = region.signed_distance(cand[alive, :2] + along[j] * direction[alive])
+        clear[alive] = np.minimum(clear[alive], d)
+        alive = alive[d >= rules.edge_clearance]
+    return np.column_stack([cand[alive], clear[alive]])
 
 
 def _far_enough(cand: np.ndarray, accepted: Sequence[Pose], rules: ContactRules) -> np.ndarray:
@@ -68,6 +82,7 @@ def repair(
     rules: ContactRules,
     target: Pose | None = None,
     fixed: Sequence[Pose] = (),
+    checked: Sequence[Verdict] | None = None,
 ) -> list[Pose]:
     """Contacts that all pass the core check, in order; each invalid one is moved to the
     nearest passing pose (tip displacement), or dropped when none passes.
@@ -79,8 +94,15 @@ def repair(
     (if given) instead, else the deepest candidates are tried. When nothing near passes, a
     finer grid is searched deepest first: on a film with barely room for a contact, the few
     poses that fit lie between the coarse grid's. The result may hold fewer poses than given.
+
+    ``checked``: the verdicts of :func:`~labflow.geometry.check_contacts` on ``poses`` with
+    ``fixed``, if already made (the predictors check a whole batch at once): the poses before
+    the first failure are kept as they stand.
     """
-    accepted: list[Pose] = list(fixed)
+    passed = 0
+    while checked is not None and passed < len(poses) and checked[passed]:
+        passed += 1
+    accepted: list[Pose] = [*fixed, *poses[:passed]]
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
     # The fine search ranks by depth alone, so with the same accepted contacts it would find
@@ -88,7 +110,7 @@ def repair(
     fine_failed_at: int | None = None
     step = max(1.0, rules.min_separation / 2)
     tip = 0.5 * rules.contact_length * math.pi / 180.0  # tip travel per degree of yaw
-    for pose in poses:
+    for pose in poses[passed:]:
         if pose.is_finite() and check_contact(pose, region, accepted, rules):
             accepted.append(pose)
             continue

@@ -13,13 +13,31 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from labflow.errors import UsageError
 from labflow.geometry import ContactRules, Pose, check_contacts
 from labflow.protocols import Film, Unplaced
+
+
+class PredictorsByScale:
+    """One pose predictor per crop scale (mm per px), each made on first use by ``make`` from
+    ``options`` plus that ``mm_per_px``: a predictor frames crops in its own canonical pixels,
+    and making one loads its weights, so each scale's is made once per run."""
+
+    def __init__(self, make: Callable[[dict[str, Any]], Any], options: Mapping[str, Any]
+                 ) -> None:
+        self.make, self.options = make, dict(options)
+        self._made: dict[float, Any] = {}
+
+    def __call__(self, mm_per_px: float) -> Any:
+        scale = float(mm_per_px)
+        if scale not in self._made:
+            self._made[scale] = self.make({**self.options, "mm_per_px": scale})
+        return self._made[scale]
+
 
 NO_CROP = "film has no crop"
 FAILED_ON_REGION = "failed on the film's region"

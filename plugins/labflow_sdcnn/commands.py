@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from labflow.errors import UsageError
+from labflow.errors import UsageError, first_problem
 
 from .params import MODEL_MM_PER_PX, TrainConfig
 
@@ -72,8 +72,7 @@ def make_predictor(name: str, **params: Any):
         try:
             params = dict(model.model_validate(params))
         except ValidationError as exc:
-            first = exc.errors()[0]
-            raise UsageError(f"predictor '{name}': {first['loc'][0]}: {first['msg']}") from None
+            raise UsageError(f"predictor '{name}': {first_problem(exc)}") from None
     return factory(**params)
 
 

@@ -42,22 +42,18 @@ class PredictPosesStage:
                  options: dict[str, Any] | None = None) -> None:
         self.predictor_name, self.k = predictor, k
         self.options = dict(options or {})
-        self._by_scale: dict[float, Any] = {}
+        from labflow.placing import PredictorsByScale
+
+        from .commands import make_predictor
+
+        self._predictor = PredictorsByScale(lambda params: make_predictor(predictor, **params),
+                                            self.options)
 
     def describe(self, graph: Any) -> str:
         return f"{self.predictor_name}, k={self.k} per film"
 
     def planned_contacts(self, graph: Any) -> int:
         return len(graph.layout) * self.k
-
-    def _predictor(self, mm_per_px: float) -> Any:
-        if mm_per_px not in self._by_scale:
-            from .commands import make_predictor
-
-            self._by_scale[mm_per_px] = make_predictor(
-                self.predictor_name, **{**self.options, "mm_per_px": mm_per_px}
-            )
-        return self._by_scale[mm_per_px]
 
     def predict(self, films: list[Any], log: Any = None) -> dict[str, list[Any]]:
         """Robot-frame poses per film id; films without a crop get none (logged)."""

@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from labflow.checks import PluginRef
 from labflow.errors import UsageError, first_problem
 from labflow.geometry import DEFAULT_RULES, ContactRules, Pose, check_contact
+from labflow.placing import PredictorsByScale, place_extra
 from labflow.plugins import UnknownPluginError, instantiate, params_model
 from labflow.protocols import (
     ContactPolicy,
@@ -66,7 +67,9 @@ class Adaptive:
         self.rules: ContactRules = effector_rules or DEFAULT_RULES
         _check(ctx.registry, "pose_predictor", params.predictor, params.predictor_options,
                "adaptive predictor")
-        self._predictors: dict[float, Any] = {}
+        self._predictor = PredictorsByScale(
+            lambda options: _make(ctx.registry, "pose_predictor", params.predictor, options,
+                                  "adaptive predictor"), params.predictor_options)
 
     def slide(self, plan: Plan, targets: Sequence[Target], done: set[tuple[str, int]],
               films: dict[tuple[str, str], Film], refusals: dict[tuple[str, int], str]
@@ -77,14 +80,8 @@ class Adaptive:
         """Up to ``n`` poses (robot mm) valid on ``film`` around the ``fixed`` contacts."""
         if n <= 0 or film.crop is None or film.crop_frame is None:
             return []
-        from labflow.placing import place_extra
-
-        scale = float(film.crop_frame.mm_per_px)
-        if scale not in self._predictors:
-            options = {**self.p.predictor_options, "mm_per_px": scale}
-            self._predictors[scale] = _make(self.ctx.registry, "pose_predictor",
-                                            self.p.predictor, options, "adaptive predictor")
-        placement = place_extra(self._predictors[scale], film, n, list(fixed), self.rules)
+        placement = place_extra(self._predictor(film.crop_frame.mm_per_px), film, n,
+                                list(fixed), self.rules)
         for note in placement.notes:
             log.info("film %s, extra contacts: %s", film.id, note)
         return list(placement.poses)

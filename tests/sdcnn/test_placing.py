@@ -98,3 +98,13 @@ def test_a_predictor_at_another_scale_is_refused(sdcnn):
     with pytest.raises(UsageError, match="crop is at 0.05 mm/px but the pose predictor works "
                                          "at 0.117 mm/px"):
         place_extra(sdcnn, f, 1, [])
+
+
+def test_a_predictor_is_made_once_per_crop_scale_with_that_scale():
+    from labflow.placing import PredictorsByScale
+
+    made: list[dict] = []
+    by_scale = PredictorsByScale(lambda params: made.append(params) or len(made), {"k": 1})
+    assert [by_scale(0.05), by_scale(0.05), by_scale(np.float64(0.1)), by_scale(0.05)] \
+        == [1, 1, 2, 1]
+    assert made == [{"k": 1, "mm_per_px": 0.05}, {"k": 1, "mm_per_px": 0.1}]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from labflow.geometry import MaskRegion, PixelFrame, Pose, check_contacts
+from labflow.placing import PredictorsByScale
 from labflow.protocols import Film
 
 
@@ -36,7 +37,7 @@ def test_a_plain_predictor_gets_its_poses_checked_and_mapped():
 
     film = disc_film()
     stage = PredictPosesStage(predictor="centre-only", k=2)
-    stage._by_scale[MM] = CentreOnly()
+    stage._predictor = PredictorsByScale(lambda params: CentreOnly(), {})  # not registered
     poses = stage.predict([film])["A1"]
     # The off-film pose is dropped by the core check (default rules); the centre one is
     # mapped to the robot frame.
@@ -50,7 +51,7 @@ def test_contacts_the_predictor_could_not_place_are_named_with_why():
 
     film = disc_film()
     stage = PredictPosesStage(predictor="centre-only", k=4)
-    stage._by_scale[MM] = CentreOnly()
+    stage._predictor = PredictorsByScale(lambda params: CentreOnly(), {})  # not registered
     poses, unplaced = stage.place([film], batch="2")
     # Of 4 asked: the centre pose kept (index 0), the off-film one failed on the region
     # (index 1), and 2 the predictor never proposed (no room on film).

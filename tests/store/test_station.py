@@ -18,6 +18,7 @@ psycopg = pytest.importorskip("psycopg")
 
 from labflow.campaigns import Queue, run_name  # noqa: E402  (needs psycopg)
 from labflow.storage.postgresql import schema_name  # noqa: E402
+from labflow_fourpoint.bench.stations import write_recipe  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 SCALE = "1000000"
@@ -28,9 +29,22 @@ def url(postgresql) -> str:
     return postgresql.new_database()
 
 
+# The campaign recipe as the station bench writes it: no viewer and, as `calibration:
+# simulated-bench` allows, no per-slide bed-camera calibration (these tests are about the
+# queue: claims, leases, kills; calibration has its own tests in tests/vision/).
+SLIDE = {"rows": 2, "cols": 4, "k": 3, "points": 40}  # 24 contacts: a kill lands mid-slide
+
+
 @pytest.fixture
-def recipe(small_slide_recipe, tmp_path) -> Path:
-    return small_slide_recipe("photoconductivity-campaign.yaml", tmp_path)
+def recipe(tmp_path) -> Path:
+    return write_recipe(tmp_path / "station.yaml", **SLIDE, calibrate=False)
+
+
+@pytest.fixture
+def tiny_slides(tmp_path) -> Path:
+    """Three films and one contact each, on 10-point sweeps: enough to see who measured what."""
+    return write_recipe(tmp_path / "tiny.yaml", rows=1, cols=3, k=1, points=10,
+                        calibrate=False)
 
 
 def labflow(*args: str, **env: str) -> subprocess.Popen:
@@ -94,7 +108,8 @@ def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]
     return proc.returncode, out, err
 
 
-def test_two_stations_share_a_campaign_each_slide_by_one(url, recipe, tmp_path):
+def test_two_stations_share_a_campaign_each_slide_by_one(url, tiny_slides, tmp_path):
+    recipe = tiny_slides
     cid = submit(recipe, url, slides=3)
     procs = [station(recipe, url, cid, f"robot-{n}", tmp_path / "runs") for n in (1, 2)]
     results = [finish(p) for p in procs]
@@ -152,12 +167,12 @@ def test_a_killed_stations_slide_is_reclaimed_and_every_pose_measured_once(url, 
     assert stations == {"killed", "rescuer"}  # each pose traced to the station that measured it
 
 
-def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, small_slide_recipe,
-                                                              tmp_path):
+def test_a_station_with_another_recipe_is_refused_in_one_line(url, recipe, tmp_path):
     cid = submit(recipe, url, slides=1)
-    (tmp_path / "other").mkdir()
-    other = small_slide_recipe("photoconductivity-campaign.yaml", tmp_path / "other",
-                               {"slide_exchange_s: 30": "slide_exchange_s: 31"})
+    text = recipe.read_text()
+    assert text.count("slide_exchange_s: 30") == 1
+    other = tmp_path / "other.yaml"
+    other.write_text(text.replace("slide_exchange_s: 30", "slide_exchange_s: 31"))
     rc, out, err = finish(station(other, url, cid, "wrong", tmp_path / "runs"), timeout=120)
     assert rc == 1 and len(err.strip().splitlines()) == 1, err
     assert f"not the recipe of campaign {cid}" in err and PASSWORD not in err

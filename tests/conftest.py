@@ -67,6 +67,18 @@ def run_labflow():
     return _run_labflow
 
 
+def _start_labflow(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "labflow", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture(scope="session")
+def start_labflow():
+    """Start the ``labflow`` command in a subprocess and return it (its output piped), so that
+    independent runs can go side by side: ``start_labflow("run", recipe, ...)``."""
+    return _start_labflow
+
+
 # pytest-xdist makes session fixtures once per worker, and `--dist loadfile` may send two files
 # that share one to two workers: these folders' files go to one worker as a whole.
 SHARED_SESSION_FIXTURES = (

@@ -24,10 +24,21 @@ EDITS = {"params: {count: 29}": "params: {count: 2}", "bench: realistic": EXCHAN
          "points: 40,": "points: 4,"}
 
 
-def _campaign(tmp, small_slide_recipe, run_labflow, edits):
-    recipe = small_slide_recipe("photoconductivity-campaign.yaml", tmp, {**EDITS, **edits})
-    proc = run_labflow("run", recipe, "--out", tmp / "run")
-    assert proc.returncode == 0, proc.stderr
+# Three independent campaigns, each in its own folder (the third one's slide 1 is refused
+# below), started together: one run keeps about one core busy, so two cores run them side by
+# side instead of one after another.
+CAMPAIGNS = {
+    "registered": {},
+    "unregistered": {REGISTER: ""},
+    # Slide 1's exchange turns it by 0.93 deg (slide 0's by 0.22): beyond a 0.5 deg limit.
+    "refused": {REGISTER: REGISTER.replace("calibration: auto",
+                                           "calibration: auto, max_rotation_deg: 0.5")},
+}
+
+
+def _results(tmp, proc):
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
     summary = json.loads((tmp / "run" / "summary.json").read_text())
     store = Store(tmp / "run")
     rows = list(store.measurements())
@@ -36,18 +47,37 @@ def _campaign(tmp, small_slide_recipe, run_labflow, edits):
     exchanges = {e["batch"]: e for e in json.loads((truth / "bench.json").read_text())
                  ["exchanges"]}
     contacts = [json.loads(line) for line in (truth / "contacts.jsonl").read_text().splitlines()]
-    return summary, rows, exchanges, contacts, proc.stderr
+    return summary, rows, exchanges, contacts, stderr
 
 
 @pytest.fixture(scope="module")
-def registered(tmp_path_factory, small_slide_recipe, run_labflow):
-    return _campaign(tmp_path_factory.mktemp("registered"), small_slide_recipe, run_labflow, {})
+def campaigns(tmp_path_factory, small_slide_recipe, start_labflow):
+    started = {}
+    for name, edits in CAMPAIGNS.items():
+        tmp = tmp_path_factory.mktemp(name)
+        recipe = small_slide_recipe("photoconductivity-campaign.yaml", tmp, {**EDITS, **edits})
+        started[name] = tmp, start_labflow("run", recipe, "--out", tmp / "run")
+    try:
+        return {name: _results(tmp, proc) for name, (tmp, proc) in started.items()}
+    finally:
+        for _, proc in started.values():
+            proc.kill()
+            proc.wait()
 
 
 @pytest.fixture(scope="module")
-def unregistered(tmp_path_factory, small_slide_recipe, run_labflow):
-    return _campaign(tmp_path_factory.mktemp("unregistered"), small_slide_recipe, run_labflow,
-                     {REGISTER: ""})
+def registered(campaigns):
+    return campaigns["registered"]
+
+
+@pytest.fixture(scope="module")
+def unregistered(campaigns):
+    return campaigns["unregistered"]
+
+
+@pytest.fixture(scope="module")
+def refused(campaigns):
+    return campaigns["refused"]
 
 
 def _true_motion(exchange: dict, at: list[float]) -> tuple[float, float, float]:
@@ -98,14 +128,6 @@ def test_without_registration_contacts_land_off_by_the_exchange(unregistered):
     errors = _landing_errors(_by_contact(contacts, "actual"), _by_contact(contacts, "intended"))
     biggest = max(math.hypot(e["dx_mm"], e["dy_mm"]) for e in exchanges.values())
     assert max(errors) > 0.5 * biggest > 0.07
-
-
-@pytest.fixture(scope="module")
-def refused(tmp_path_factory, small_slide_recipe, run_labflow):
-    # Slide 1's exchange turns it by 0.93 deg (slide 0's by 0.22): beyond a 0.5 deg limit.
-    strict = REGISTER.replace("calibration: auto", "calibration: auto, max_rotation_deg: 0.5")
-    return _campaign(tmp_path_factory.mktemp("refused"), small_slide_recipe, run_labflow,
-                     {REGISTER: strict})
 
 
 def test_a_slide_that_cannot_be_registered_is_not_measured_blind(refused):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -67,16 +68,39 @@ def run_labflow():
     return _run_labflow
 
 
-def _start_labflow(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "labflow", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+class Started:
+    """A ``labflow`` command started in a subprocess, its output going to temporary files (a
+    pipe nobody reads while it runs could fill and stall it)."""
+
+    def __init__(self, *args: str) -> None:
+        self.args = [sys.executable, "-m", "labflow", *map(str, args)]
+        # Open past this call (closed by stop()), hence no `with`.
+        self._out = tempfile.TemporaryFile("w+")  # noqa: SIM115
+        self._err = tempfile.TemporaryFile("w+")  # noqa: SIM115
+        self.proc = subprocess.Popen(self.args, stdout=self._out, stderr=self._err, text=True)
+
+    def finish(self, timeout: float = 300) -> subprocess.CompletedProcess:
+        """Wait for it to end (``timeout`` s at most): its exit status and output."""
+        returncode = self.proc.wait(timeout=timeout)
+        self._out.seek(0)
+        self._err.seek(0)
+        return subprocess.CompletedProcess(self.args, returncode, self._out.read(),
+                                           self._err.read())
+
+    def stop(self) -> None:
+        """Kill it if it still runs (a test that failed before it waited), close its files."""
+        self.proc.kill()
+        self.proc.wait()
+        self._out.close()
+        self._err.close()
 
 
 @pytest.fixture(scope="session")
 def start_labflow():
-    """Start the ``labflow`` command in a subprocess and return it (its output piped), so that
-    independent runs can go side by side: ``start_labflow("run", recipe, ...)``."""
-    return _start_labflow
+    """Start the ``labflow`` command in the background, so that independent runs go side by
+    side: ``started = start_labflow("run", recipe, ...)``, later ``started.finish()`` (a
+    ``CompletedProcess``, as ``run_labflow`` gives) and ``started.stop()``."""
+    return Started
 
 
 # pytest-xdist makes session fixtures once per worker, and `--dist loadfile` may send two files
@@ -89,10 +113,10 @@ SHARED_SESSION_FIXTURES = (
 # The longest files and folders (docs/benchmarks.md, "Test suite"), handed out first: xdist
 # otherwise orders them by test count, and these few-test ones would end the run on one worker.
 LONGEST_FIRST = (
-    "tests/store/test_station.py",
-    "tests/campaign/test_registration.py",
     "tests/authoring/",
+    "tests/store/test_station.py",
     "tests/engine/test_counts.py",
+    "tests/campaign/test_registration.py",
     "tests/throughput/test_placement_bench.py",
     "tests/marlin/test_height.py",
     "tests/engine/test_durability.py",

@@ -36,9 +36,9 @@ CAMPAIGNS = {
 }
 
 
-def _results(tmp, proc):
-    _, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 0, stderr
+def _results(tmp, started):
+    proc = started.finish()
+    assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp / "run" / "summary.json").read_text())
     store = Store(tmp / "run")
     rows = list(store.measurements())
@@ -47,7 +47,7 @@ def _results(tmp, proc):
     exchanges = {e["batch"]: e for e in json.loads((truth / "bench.json").read_text())
                  ["exchanges"]}
     contacts = [json.loads(line) for line in (truth / "contacts.jsonl").read_text().splitlines()]
-    return summary, rows, exchanges, contacts, stderr
+    return summary, rows, exchanges, contacts, proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +58,10 @@ def campaigns(tmp_path_factory, small_slide_recipe, start_labflow):
         recipe = small_slide_recipe("photoconductivity-campaign.yaml", tmp, {**EDITS, **edits})
         started[name] = tmp, start_labflow("run", recipe, "--out", tmp / "run")
     try:
-        return {name: _results(tmp, proc) for name, (tmp, proc) in started.items()}
+        return {name: _results(tmp, run) for name, (tmp, run) in started.items()}
     finally:
-        for _, proc in started.values():
-            proc.kill()
-            proc.wait()
+        for _, run in started.values():
+            run.stop()
 
 
 @pytest.fixture(scope="module")

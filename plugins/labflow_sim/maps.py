@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from labflow.geometry import PixelFrame, sample_bilinear
 from labflow_sim.films import RANGES, FilmTruth
@@ -103,6 +102,8 @@ def thickness(film: FilmTruth, edge: np.ndarray) -> np.ndarray:
 
 
 def _mottle(rng: np.random.Generator, shape: tuple[int, int], res: float) -> np.ndarray:
+    from scipy.ndimage import gaussian_filter  # 0.7 s to import: not on every command's start
+
     out = np.zeros(shape)
     for scale in _MOTTLE_SCALES_MM:
         out += gaussian_filter(rng.normal(size=shape), scale / res, mode="reflect")

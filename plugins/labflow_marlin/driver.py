@@ -119,6 +119,11 @@ class MarlinParams(BaseModel):
         None, gt=0, description="over a fitted surface map, lift and travel this far above the "
         "highest surface estimate along each move instead of at travel_z_mm (None: always "
         "travel_z_mm)")
+    blend_mm: float | None = Field(
+        0.15, gt=0, description="with hops, Z rises alone only to this far above the surface "
+        "estimate, and the rest of the way to the hop height during the move itself (one G1 "
+        "with Z), where that straight line stays this far above the estimate all along "
+        "(None: Z always rises alone first)")
     z_slow_mm_s: float = Field(1.0, gt=0, description="final approach speed")
     overtravel_mm: float = Field(0.05, ge=0, le=MAX_OVERTRAVEL_MM, description="press past")
     contact_retries: int = Field(2, ge=0, le=5)
@@ -364,10 +369,12 @@ class Marlin:
         if set(target) == {"z"}:
             z = AxisLimits(min(feed_mm_s, m.z.speed), m.z.accel)
             return MotionModel(m.xy, z, m.yaw).z_time(target["z"] - here["z"])
-        if set(target) != {"x", "y", "yaw"}:
-            raise ValueError(f"a move is XY and yaw together, or Z alone: {sorted(target)}")
+        if set(target) - {"z"} != {"x", "y", "yaw"}:
+            raise ValueError(f"a move is XY and yaw together (with Z rising during a hop), or "
+                             f"Z alone: {sorted(target)}")
         start = Pose(here["x"], here["y"], here["yaw"])
-        return m.move_time(start, Pose(target["x"], target["y"], target["yaw"]))
+        xy = m.move_time(start, Pose(target["x"], target["y"], target["yaw"]))
+        return max(xy, m.z_time(target.get("z", here["z"]) - here["z"]))
 
     # -- commands ---------------------------------------------------------------------------
 
@@ -509,9 +516,18 @@ class Marlin:
         if self.kinematics is None:
             return target, self._lag
         here = self._require_homed()
-        (x, lag_x), (y, lag_y) = (self.kinematics.approach(target[a], here[a], k)
+        (x, lag_x), (y, lag_y) = (self._approach(target[a], here[a], k)
                                   for k, a in enumerate(("x", "y")))
         return {**target, "x": x, "y": y}, (lag_x, lag_y)
+
+    def _approach(self, target: float, here: float, axis: int) -> tuple[float, float]:
+        """One axis's command and lag: where the carriage already stands at ``target`` (its
+        command and lag as they are), nothing; else from the side the model knows. (A
+        reversal there would only take up the backlash: a move that goes nowhere.)"""
+        assert self.kinematics is not None
+        if abs(here + self._lag[axis] - target) <= 1e-6:
+            return here, self._lag[axis]
+        return self.kinematics.approach(target, here, axis)
 
     def check_pose(self, pose: Pose) -> str:
         """'' if the contact pose can be reached, else why not (no I/O). With an arm model the
@@ -536,11 +552,15 @@ class Marlin:
         for attempt in range(2):
             try:
                 await self._ensure_homed()
-                await self._lift_to(self._clear_z(pose))
+                rise = await self._rise_for(pose)
                 target, lag = self._compensated(cmd)
                 self._check(**target)  # the command really sent, backlash included
+                if self._settled and self._at(target) and lag == self._lag:
+                    # Already there, after a completed move (moved on to it earlier).
+                    await self._lift_to(rise.get("z", 0.0))
+                    return
                 self._settled = False
-                await self._move(target, self.params.xy_speed_mm_s)
+                await self._move({**target, **rise}, self.params.xy_speed_mm_s)
                 self._lag = lag
                 self._settled = True
                 return
@@ -550,6 +570,10 @@ class Marlin:
                 # Moves are absolute: after a reconnect and re-home the same move is safe.
                 if attempt or not self.params.rehome_after_reconnect:
                     raise
+
+    def _at(self, target: dict[str, float]) -> bool:
+        c = self._command
+        return c is not None and all(abs(c[a] - v) <= 1e-9 for a, v in target.items())
 
     async def _ensure_homed(self) -> None:
         """Homed and connected, re-homing by itself only after a reconnect (if allowed)."""
@@ -572,23 +596,52 @@ class Marlin:
         if c["z"] < z - 1e-6:
             await self._move({"z": z}, self.params.z_speed_mm_s)
 
+    async def _rise_for(self, pose: Pose) -> dict[str, float]:
+        """Raise Z for a move to ``pose``: alone to the height it travels at; or, with hops
+        and ``blend_mm``, alone only to ``blend_mm`` above the surface estimate here, the move
+        rising the rest of the way (the Z it is to end at, for its G1), where the straight
+        line from there to the hop height over ``pose`` stays ``blend_mm`` above the estimate
+        at every sample along the way. Returns ``{"z": ...}`` for the move, or nothing."""
+        clear = self._clear_z(pose)
+        blend = self.params.blend_mm
+        z = self._require_homed()["z"]
+        if blend is None or not self._hopping() or z >= clear - 1e-6:
+            await self._lift_to(clear)
+            return {}
+        path = self._path_to(pose)
+        first = min(clear, max(z, self.surface_at(*path[0]) + blend))
+        n = len(path) - 1
+        if any(first + k / n * (clear - first) < self.surface_at(x, y) + blend - 1e-9
+               for k, (x, y) in enumerate(path)):
+            await self._lift_to(clear)  # the line would pass too close: rise alone
+            return {}
+        await self._lift_to(first)
+        return {"z": clear} if clear > first + 1e-6 else {}
+
+    def _hopping(self) -> bool:
+        return (self.params.hop_mm is not None and self._fitted and not self._mapping
+                and self._command is not None)
+
+    def _path_to(self, to: Pose | None) -> list[tuple[float, float]]:
+        """The contact point's way from here to ``to`` (or here alone), every 0.5 mm."""
+        c = self._require_homed()
+        here = self._contact_of(Pose(c["x"], c["y"], c["yaw"]))
+        end = to or here
+        steps = max(1, math.ceil(math.hypot(end.x - here.x, end.y - here.y) / 0.5))
+        return [(here.x + k / steps * (end.x - here.x), here.y + k / steps * (end.y - here.y))
+                for k in range(steps + 1)]
+
     def _clear_z(self, to: Pose | None = None) -> float:
         """The height to lift to before moving the contact point from where it is to ``to``
         (or before staying put): ``hop_mm`` above the highest surface estimate along the way,
         sampled every 0.5 mm, over a fitted map; else the travel height. Never above the
         travel height, which is what a move without a fitted map uses."""
         travel = self.params.travel_z_mm
-        hop = self.params.hop_mm
-        if hop is None or not self._fitted or self._mapping or self._command is None:
+        if not self._hopping():
             return travel
-        c = self._command
-        here = self._contact_of(Pose(c["x"], c["y"], c["yaw"]))
-        end = to or here
-        steps = max(1, math.ceil(math.hypot(end.x - here.x, end.y - here.y) / 0.5))
-        highest = max(self.surface_at(here.x + k / steps * (end.x - here.x),
-                                      here.y + k / steps * (end.y - here.y))
-                      for k in range(steps + 1))
-        return min(travel, highest + hop)
+        assert self.params.hop_mm is not None
+        highest = max(self.surface_at(x, y) for x, y in self._path_to(to))
+        return min(travel, highest + self.params.hop_mm)
 
     async def move_z(self, z: float, speed_mm_s: float | None = None) -> None:
         """Z alone. Going below the travel height needs a completed move to a checked pose."""

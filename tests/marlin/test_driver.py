@@ -97,6 +97,31 @@ def test_touchdown_moves_z_alone_fast_then_slow(tiny):
     run_sim(main)
 
 
+def test_a_move_to_where_the_carriage_stands_sends_nothing(tiny):
+    """With backlash compensation, a second move to the same pose used to reverse each axis
+    by the backlash (a move that goes nowhere, and takes time); it sends nothing now, and a
+    move elsewhere still approaches as the model says."""
+    from labflow.kinematics import ArmModel
+
+    async def main():
+        tiny.attach()
+        marlin = Marlin(port=str(tiny.peer.path), r0_mm=0.0)
+        await marlin.open()
+        await marlin.home()
+        marlin.set_kinematics(ArmModel(0.0, backlash_x_mm=0.05, backlash_y_mm=0.04))
+        for pose in (Pose(40.0, 30.0, 0.0), Pose(20.0, 10.0, 0.0)):  # from + and from -
+            await marlin.move_to(pose)
+            before = len(tiny.commands)
+            await marlin.move_to(pose)
+            assert tiny.commands[before:] == []
+            assert await marlin.position() == pytest.approx(pose)
+        await marlin.move_to(Pose(20.0, 12.0, 0.0))  # X stays: Y goes + to 12, no lag
+        assert tiny.commands[-3].split(" F")[0] == "G1 X19.95 Y12 A0"
+        await marlin.close()
+
+    run_sim(main)
+
+
 def test_registered_as_the_marlin_device_with_its_params(monkeypatch):
     from labflow.engine import instantiate
     from labflow.plugins import get_registry, reset_registry

@@ -23,10 +23,11 @@ TRAVEL_Z = 3.0  # the driver's default travel height
 _Z = re.compile(r"G1 .*Z(-?[\d.]+)")
 
 
-def visit(hop: float | None, transcript: Path) -> dict[str, Any]:
+def visit(hop: float | None, transcript: Path, direct: bool = False) -> dict[str, Any]:
     """A height map, then a touchdown (by current onset) on every third film in turn, lifting
-    after each; what the truth saw, the Z of every lift (from the driver's transcript) and the
-    modelled seconds the contacts took."""
+    after each (``direct``: moving straight on to the next, which lifts as it goes); what the
+    truth saw, the Z of every lift (from the driver's transcript) and the modelled seconds the
+    contacts took."""
 
     async def main() -> dict[str, Any]:
         sim = labs.make_lab(truth_maps=False, seed=0, bench="realistic")
@@ -50,11 +51,15 @@ def visit(hop: float | None, transcript: Path) -> dict[str, Any]:
                 await motion.move_to(pose)
                 ok.append((await probe.touchdown()).ok)
                 await meter.make_safe()
-                await motion.lift()
-                lifts.append((motion._command["z"], motion.surface_at(pose.x, pose.y)))
-            sent = [line for line in transcript.read_text().splitlines()[:mapped]
-                    if " > " in line]
+                if not direct:
+                    await motion.lift()
+                    lifts.append((motion._command["z"], motion.surface_at(pose.x, pose.y)))
+            await motion.lift()
+            lines = transcript.read_text().splitlines()
+            sent = [line for line in lines[:mapped] if " > " in line]
             return {"ok": ok, "lifts": lifts, "seconds": clock.now() - t0,
+                    "blended": [line for line in lines[mapped:]
+                                if " > " in line and _Z.search(line) and " X" in line],
                     "drags": sim.events("drag"), "damage": len(sim.slide.damage),
                     "overtravel": [e["max_overtravel_mm"] for e in sim.events("lift")],
                     "map_z": [float(z.group(1)) for line in sent if (z := _Z.search(line))]}
@@ -70,7 +75,9 @@ def visit(hop: float | None, transcript: Path) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, dict[str, Any]]:
     tmp = tmp_path_factory.mktemp("hop")
-    return {name: visit(hop, tmp / f"{name}.txt") for name, hop in (("hop", 0.3), ("no", None))}
+    runs = {name: visit(hop, tmp / f"{name}.txt") for name, hop in (("hop", 0.3), ("no", None))}
+    runs["on"] = visit(0.3, tmp / "on.txt", direct=True)
+    return runs
 
 
 def test_hops_stay_low_and_nothing_drags(runs):
@@ -95,3 +102,16 @@ def test_without_hops_every_lift_goes_to_the_travel_height_and_takes_longer(runs
     # A 2 mm lift and a 1.7 mm fast approach, against 0.3 mm each way: 0.3 s a contact.
     saved = (no["seconds"] - hop["seconds"]) / len(hop["ok"])
     assert saved > 0.3, saved
+
+
+def test_moving_straight_on_rises_during_the_move_and_nothing_drags(runs):
+    """Moved on from a contact without a lift first, Z rises alone only ``blend_mm`` above the
+    surface and the rest of the way within the move's G1: quicker, and the truth saw no tip
+    touch anything while the head moved."""
+    on, hop = runs["on"], runs["hop"]
+    assert len(on["ok"]) == len(hop["ok"]) and all(on["ok"])
+    assert len(on["blended"]) >= len(on["ok"]) // 2, on["blended"]
+    assert on["drags"] == [] and on["damage"] == 0
+    assert all(0.01 <= o <= 0.10 for o in on["overtravel"]), on["overtravel"]
+    saved = (hop["seconds"] - on["seconds"]) / len(on["ok"])
+    assert saved > 0.02, saved

@@ -94,6 +94,10 @@ class FourPointParams(ContactParams):
     contact_retries: int = Field(
         1, ge=0, le=5, description="times a contact interrupted by a device fault (a "
         "disconnect, an unrecovered timeout) is made safe and measured again")
+    query_lead_s: float = Field(
+        0.03, ge=0, le=0.1, description="a query that follows a wait (the contact settle, "
+        "the LEDs' settle or decay) is sent this long before the wait ends: the meter's "
+        "turnaround, so that its first reading comes as the wait ends")
     touch: Literal["verify", "onset"] = Field(
         "verify", description="verify: trust the positioner's surface estimate and check the "
         "contact with one reading; onset: find the surface by current onset at the verify bias "
@@ -319,17 +323,17 @@ class FourPointProbe(ContactEffector):
         raise AssertionError("unreachable")
 
     async def in_contact(self, film: Film, pose: Pose, contact: Contact, lap: Lap) -> Any:
-        clock = clocks.get()
         safe = False
         try:
-            await clock.sleep(self.p.contact_settle_s)  # the spring-loaded tips come to rest
+            await self._dark()  # the decay runs on through the settle and the check
+            await self._settle()  # the spring-loaded tips come to rest
             lap("contact_settle")
-            await self._dark()
-            lap("dark_wait")
             contact, seat = await self._seat(contact)
             lap("contact_check")
             if seat.failed:
                 return Readings(None, None, seat, contact)
+            await self._wait_dark()  # what is left of the decay, before the dark sweep
+            lap("dark_wait")
             record: SweepRecord | None = None
             if self.p.sweep.mode == "full":
                 dark, lit, lit_s = await self._overlapped_sweeps(pose, lap)
@@ -351,7 +355,11 @@ class FourPointProbe(ContactEffector):
         """The paper's sweeps, the contact made safe after them. A meter that keeps a sweep's
         readings in its buffer sends them back while the LEDs settle (dark), and while the
         probe lifts and moves on to the next pose (lit), once the contact is safe."""
-        dark = await self._sweep(self._lights_on, lap, "dark_sweep")
+        async def lights_on() -> None:  # while the dark readings come back
+            await self._lights_on(settle=False)
+
+        dark = await self._sweep(lights_on, lap, "dark_sweep")
+        await self._wait_lit()
         lap("led_settle")
         start = self._lit_now()
         lit_end: list[float] = []
@@ -364,9 +372,8 @@ class FourPointProbe(ContactEffector):
             lap("safe")
 
         async def lift() -> None:  # and on to the next contact, while the readings return
-            await self.motion.lift()
-            if not keep_lit:
-                await self._go_on(pose)
+            if keep_lit or not await self._go_on(pose):
+                await self.motion.lift()  # (a move on lifts first, or as it goes on a hop)
 
         during = lift if self.p.led_decay == "overlapped" else _nothing
         lit = await self._sweep(during, lap, "lit_sweep", before=make_safe)
@@ -428,30 +435,47 @@ class FourPointProbe(ContactEffector):
         return Sweep(np.asarray(readings.voltage), np.asarray(readings.current),
                      list(readings.flags))
 
-    async def _go_on(self, pose: Pose) -> None:
+    async def _go_on(self, pose: Pose) -> bool:
         """Move on to the pose after ``pose`` in the plan :meth:`prepare_plan` was handed
-        (its own move then finds the probe there). A move that fails is left to that contact,
-        which moves (and reports) for itself: this contact is measured and safe."""
+        (its own move then finds the probe there); whether it did. A move that fails is left
+        to that contact, which moves (and reports) for itself: this contact is measured and
+        safe (the lift after it sees to that)."""
         plan = self._plan
         nxt = next((plan[i + 1] for i, p in enumerate(plan[:-1]) if p == pose), None)
         if nxt is None:
-            return
+            return False
         try:
             await self.motion.move_to(nxt)
         except Exception as exc:  # a fault; the next contact's own move deals with it
             log.warning("moving on to the next contact failed (%s): left to it", exc)
+            return False
+        return True
 
     async def _dark(self) -> None:
-        """LEDs off if they were kept on (for a re-measure that did not come), then what is
-        left of their decay."""
+        """LEDs off if they were kept on (for a re-measure that did not come): their decay
+        starts now."""
         if self._lit_since is not None:
             await self.light.off()
             self._lights_out()
-        await self._wait_dark()
+
+    async def _settle(self) -> None:
+        """The contact settle, the query that follows it sent in its last ``query_lead_s``."""
+        await clocks.get().sleep(max(0.0, self.p.contact_settle_s - self.p.query_lead_s))
 
     async def _wait_dark(self) -> None:
+        """What is left of the last contact's LED decay (the next query sent just before
+        its end)."""
         if hasattr(self.light, "wait_dark"):
-            await self.light.wait_dark()  # what is left of the last contact's LED decay
+            await self.light.wait_dark(**self._early(self.light.wait_dark))
+
+    async def _wait_lit(self) -> None:
+        """What is left of the LEDs' settle, where the board waits it apart from switching
+        on (the next query sent just before its end)."""
+        if hasattr(self.light, "wait_lit"):
+            await self.light.wait_lit(**self._early(self.light.wait_lit))
+
+    def _early(self, wait: Any) -> dict[str, float]:
+        return {"early_s": self.p.query_lead_s} if _takes(wait, "early_s") else {}
 
     # -- the contact check --
 
@@ -465,7 +489,7 @@ class FourPointProbe(ContactEffector):
         if seat.poor and press is not None and self.p.press_mm > 0:
             contact = await press(contact, self.p.press_mm)
             seat.pressed = True
-            await clocks.get().sleep(self.p.contact_settle_s)
+            await self._settle()
             await self._check(seat)
         while seat.poor and seat.reseats < self.p.reseats:
             await self.meter.make_safe()  # no bias on the tips while they leave the film
@@ -475,7 +499,7 @@ class FourPointProbe(ContactEffector):
             if not contact.ok:
                 seat.failed = contact.reason or "no contact"
                 return contact, seat
-            await clocks.get().sleep(self.p.contact_settle_s)
+            await self._settle()
             await self._check(seat)
         return contact, seat
 
@@ -539,7 +563,7 @@ class FourPointProbe(ContactEffector):
                 await self.motion.lift()
                 return math.nan
             try:
-                await clocks.get().sleep(self.p.contact_settle_s)
+                await self._settle()
                 await self._wait_dark()  # nothing to wait for when the LEDs were kept on
                 contact, seat = await self._seat(contact)
                 if seat.poor or seat.failed or seat.flags:
@@ -624,20 +648,24 @@ class FourPointProbe(ContactEffector):
         await self.meter.make_safe()  # the positioner is about to move Z
         return False
 
-    async def _lights_on(self) -> None:
-        await self._switch_on()
+    async def _lights_on(self, settle: bool = True) -> None:
+        """LEDs on and settled; ``settle`` False leaves the settle to :meth:`_wait_lit` where
+        the board can wait it apart."""
+        await self._switch_on(settle)
         if self._lit_since is None:
             self._lit_since = clocks.get().now()
 
-    async def _switch_on(self) -> None:
+    async def _switch_on(self, settle: bool) -> None:
         channels = self.p.channels
+        apart = {} if settle or not hasattr(self.light, "wait_lit") else {"settle": False}
         if channels is None:
             if hasattr(self.light, "set_all"):
-                await self.light.set_all(self.p.level)
+                await self.light.set_all(self.p.level, **_taken(self.light.set_all, apart))
                 return
             channels = list(range(1, int(getattr(self.light, "channels", 1)) + 1))
         if hasattr(self.light, "set_many"):
-            await self.light.set_many(dict.fromkeys(channels, self.p.level))
+            await self.light.set_many(dict.fromkeys(channels, self.p.level),
+                                      **_taken(self.light.set_many, apart))
         else:
             for c in channels:
                 await self.light.set(c, self.p.level)
@@ -808,6 +836,11 @@ def _takes(fn: Any, name: str) -> bool:
         return name in inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return False
+
+
+def _taken(fn: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Those of ``kwargs`` that ``fn`` takes."""
+    return {k: v for k, v in kwargs.items() if _takes(fn, k)}
 
 
 def _merge(*lists: Sequence[str]) -> list[str]:

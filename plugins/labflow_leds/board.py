@@ -69,6 +69,7 @@ class LedBoard:
         self.wanted: dict[int, int] = {}  # channel -> duty, for the channels meant to be on
         self.resets = 0  # times the board came back from a disconnect (and was restored)
         self._off_at: float | None = None
+        self._on_at: float | None = None
 
     @staticmethod
     def estimate_settle_s(params: LedParams) -> float:
@@ -115,6 +116,8 @@ class LedBoard:
         for ch, n in sorted(self.wanted.items()):
             await self.line.request(f"LEVEL {ch} {n}", accept=lambda r: r.upper() == "OK")
             await self.line.request(f"ON {ch}", accept=lambda r: r.upper() == "OK")
+        if self.wanted:  # booted dark: the light rises again from now
+            self._on_at = clocks.get().now()
 
     def _check(self, channel: int) -> None:
         if not 1 <= channel <= self.channels:
@@ -126,11 +129,13 @@ class LedBoard:
         """One channel at ``level`` (0 switches it off), then the settle wait if it lit."""
         await self.set_many({channel: level})
 
-    async def set_many(self, levels: dict[int, float]) -> None:
-        """Several channels at once, then one settle wait if any lit."""
+    async def set_many(self, levels: dict[int, float], settle: bool = True) -> None:
+        """Several channels at once, then one settle wait if any lit (``settle``: else
+        :meth:`wait_lit` waits it)."""
         duties = {ch: duty(lv) for ch, lv in levels.items()}
         for ch in duties:
             self._check(ch)
+        changed = any(self.wanted.get(ch, 0) != n for ch, n in duties.items())
         for ch, n in sorted(duties.items()):
             if n == 0:
                 await self._command(f"OFF {ch}")
@@ -139,19 +144,37 @@ class LedBoard:
                 await self._command(f"LEVEL {ch} {n}")
                 await self._command(f"ON {ch}")
                 self.wanted[ch] = n
-        if any(duties.values()):
-            await clocks.get().sleep(self.p.settle_s)
+        if changed and self.wanted:
+            self._on_at = clocks.get().now()  # the light on the sample changes from now
+        if any(duties.values()) and settle:
+            await self.wait_lit()
 
-    async def set_all(self, level: float) -> None:
-        """Every channel at ``level``, in two commands, then the settle wait."""
+    async def set_all(self, level: float, settle: bool = True) -> None:
+        """Every channel at ``level``, in two commands, then the settle wait (``settle``:
+        else :meth:`wait_lit` waits it)."""
         n = duty(level)
         if n == 0:
             await self.off()
             return
+        wanted = dict.fromkeys(range(1, self.channels + 1), n)
         await self._command(f"LEVEL ALL {n}")
         await self._command("ON ALL")
-        self.wanted = dict.fromkeys(range(1, self.channels + 1), n)
-        await clocks.get().sleep(self.p.settle_s)
+        if wanted != self.wanted:
+            self._on_at = clocks.get().now()  # the light on the sample changes from now
+        self.wanted = wanted
+        if settle:
+            await self.wait_lit()
+
+    async def wait_lit(self, early_s: float = 0.0) -> float:
+        """Wait for what is left of ``settle_s`` since the LEDs were last switched, less
+        ``early_s`` (for a query sent that long before the light is steady); returns the
+        wait."""
+        if self._on_at is None or not self.wanted:
+            return 0.0
+        left = self.p.settle_s - (clocks.get().now() - self._on_at) - early_s
+        if left > 0:
+            await clocks.get().sleep(left)
+        return max(0.0, left)
 
     async def off(self) -> None:
         """Every channel off; the decay starts now (see :meth:`wait_dark`)."""
@@ -161,11 +184,12 @@ class LedBoard:
         if was_lit:
             self._off_at = clocks.get().now()
 
-    async def wait_dark(self) -> float:
-        """Wait for what is left of ``decay_s`` since the LEDs went off; returns the wait."""
+    async def wait_dark(self, early_s: float = 0.0) -> float:
+        """Wait for what is left of ``decay_s`` since the LEDs went off, less ``early_s`` (as
+        :meth:`wait_lit`); returns the wait."""
         if self._off_at is None or self.wanted:
             return 0.0
-        left = self.p.decay_s - (clocks.get().now() - self._off_at)
+        left = self.p.decay_s - (clocks.get().now() - self._off_at) - early_s
         if left > 0:
             await clocks.get().sleep(left)
         return max(0.0, left)

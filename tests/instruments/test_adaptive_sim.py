@@ -97,9 +97,11 @@ def test_the_adaptive_run_is_faster_in_modelled_time(both):
 # The G_ph of these three contacts on an ideal bench, slide seed 3, the default recipe's sweep:
 # the default must not move by a bit. Pinned at 2dbdf2b, before the adaptive sweep, and pinned
 # again once the overhead work (sweep transfers off the critical path, quick onset readings)
-# moved the readings against the LEDs' decay by parts in 10^5.
-TODAY = {"A1": 5.439378596345143e-09, "C4": 3.467227163370034e-08,
-         "E7": 1.6358357708127235e-07}
+# moved the readings against the LEDs' decay by parts in 10^5, and again when the lit sweep's
+# query went out in the LEDs' last 30 ms of settle (its first reading 30 ms earlier on the
+# light's rise: -2.2e-5).
+TODAY = {"A1": 5.439256712200869e-09, "C4": 3.467149325810392e-08,
+         "E7": 1.6357990672996372e-07}
 TODAY_OFFSETS = [("A1", 0.0, 0.0, 10.0), ("C4", 0.3, -0.2, 20.0), ("E7", 0.0, 0.5, 5.0)]
 
 

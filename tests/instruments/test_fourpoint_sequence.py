@@ -231,3 +231,44 @@ def test_a_failed_move_on_leaves_the_contact_measured(scripted_socket):
             return await probe.measure(FILM, Pose(5, 4, 10), 0)
 
     assert asyncio.run(go()).valid
+
+
+class Board(Recorder):
+    """A light that waits its settle and decay apart, as the LED board does (logged)."""
+
+    async def set_all(self, level: float, settle: bool = True) -> None:
+        await super().set_all(level)
+        self.log.append(f"light on all, settle {'in it' if settle else 'apart'}")
+
+    async def wait_lit(self, early_s: float = 0.0) -> float:
+        self.log.append(f"wait lit, {early_s:g} s early")
+        return 0.0
+
+    async def wait_dark(self, early_s: float = 0.0) -> float:
+        self.log.append(f"wait dark, {early_s:g} s early")
+        return 0.0
+
+
+def test_the_check_comes_before_the_decay_and_queries_go_out_a_round_trip_early(
+        scripted_socket):
+    """The contact check runs while the last contact's LED decay runs on; the dark sweep
+    waits what is left of it, the lit sweep the LEDs' settle, each query sent
+    ``query_lead_s`` before its wait ends (the contact settle's too: 0.27 of its 0.3 s)."""
+    log: list[str] = []
+    board = Board(log)
+    meter = Keithley2400(scripted_socket(Photoconductor(log, board)).resource, mode="buffered")
+    probe = FourPointProbe({"motion": board, "meter": meter, "light": board})
+
+    async def go():
+        async with meter:
+            return await probe.measure(FILM, Pose(5, 4, 10), 0)
+
+    assert asyncio.run(go()).status == "measured"
+    steps = [e for e in log if not e.startswith("meter output")]
+    start = steps.index("touchdown")
+    assert steps[start:start + 4] == ["touchdown", "meter read dark", "wait dark, 0.03 s early",
+                                      "meter read dark"]
+    lit = steps.index("meter read lit")
+    assert steps[lit - 1] == "wait lit, 0.03 s early"
+    assert "light on all, settle apart" in steps[start:lit]
+    assert probe.timing["contact_settle"] == pytest.approx(0.27, abs=0.02)

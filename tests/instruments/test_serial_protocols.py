@@ -72,6 +72,34 @@ def test_switching_lines_and_the_settle_wait(scripted_pty):
     assert state[2] == (True, 128) and state[3] == (False, 255)
 
 
+def test_the_settle_waited_apart_and_a_query_sent_early(scripted_pty):
+    """``set_all(level, settle=False)`` switches at once; ``wait_lit`` then waits what is
+    left of the settle (less ``early_s``), and nothing for a switch that changed nothing;
+    ``wait_dark(early_s)`` likewise for the decay."""
+    peer = scripted_pty(Board())
+
+    async def main():
+        clock = clocks.get()
+        async with LedBoard(peer.port, settle_s=1.0, decay_s=1.0) as leds:
+            t0 = clock.now()
+            await leds.set_all(1.0, settle=False)
+            switched = clock.now() - t0
+            await clock.sleep(0.4)  # e.g. the dark readings coming back
+            waited = await leds.wait_lit(early_s=0.03)
+            lit_at = clock.now() - t0
+            await leds.set_all(1.0)  # changes nothing: waits only the settle's last 0.03 s
+            again = clock.now() - t0 - lit_at
+            await leds.off()
+            t1 = clock.now()
+            dark = await leds.wait_dark(early_s=0.03)
+            return switched, waited, lit_at, again, dark, clock.now() - t1
+
+    switched, waited, lit_at, again, dark, dark_at = sim_run(main)
+    assert switched == pytest.approx(0.0) and waited == pytest.approx(0.57)
+    assert lit_at == pytest.approx(0.97) and again == pytest.approx(0.03)
+    assert dark == pytest.approx(0.97) and dark_at == pytest.approx(0.97)
+
+
 def test_a_garbled_command_is_sent_again(scripted_pty):
     board = Board()
     peer = scripted_pty(board)

@@ -375,13 +375,14 @@ async def sight(camera: Any, motion: Any, poses: list[tuple[Pose, int, int]],
     arm = PivotArm(motion.params.r0_mm)
     tip_z = motion.params.travel_z_mm
     expected_dots = guess.to_px(plate.points())
-    out = []
     saved = motion.kinematics
     motion.set_kinematics(None)  # the machine as it is: the fit is what finds its errors
+    seen: dict[int, Sighting] = {}
     try:
         if not motion.homed:
             await motion.home()
-        for pose, lag_x, lag_y in poses:
+        for k in await _visiting_order(motion, arm, [p for p, _, _ in poses]):
+            pose, lag_x, lag_y = poses[k]
             # lag 1: the last move on the axis goes towards -, so it starts on the + side
             pre = Pose(pose.x + (APPROACH_MM if lag_x else -APPROACH_MM),
                        pose.y + (APPROACH_MM if lag_y else -APPROACH_MM), pose.theta_deg)
@@ -390,12 +391,48 @@ async def sight(camera: Any, motion: Any, poses: list[tuple[Pose, int, int]],
             await motion.move_to(pose)
             frame = as_bgr8(await camera.capture(), "bed camera frame")
             cmd = arm.command_for(pose)
-            out.append(Sighting((cmd.x, cmd.y, cmd.theta_deg), (lag_x, lag_y),
-                                find_tips(frame, tips, pose.theta_deg),
-                                find_dots(frame, expected_dots)))
+            seen[k] = Sighting((cmd.x, cmd.y, cmd.theta_deg), (lag_x, lag_y),
+                               find_tips(frame, tips, pose.theta_deg),
+                               find_dots(frame, expected_dots))
     finally:
         motion.set_kinematics(saved)
-    return out
+    return [seen[k] for k in range(len(poses))]  # in the order asked (the hold-outs by it)
+
+
+async def _visiting_order(motion: Any, arm: PivotArm, poses: list[Pose]) -> list[int]:
+    """The poses' indices in an order quick to travel from where the head is, where the
+    positioner has a motion model (else as given): a Halton set jumps across the field and
+    the yaws."""
+    model = getattr(motion, "motion_model", None)
+    if model is None or not hasattr(motion, "position"):
+        return list(range(len(poses)))
+    here = arm.command_for(await motion.position())
+    commands = np.array([here.as_list()] + [arm.command_for(p).as_list() for p in poses])
+    return [k - 1 for k in travel_order(model.time_matrix(commands))[1:]]
+
+
+def travel_order(times: np.ndarray) -> list[int]:
+    """An open path through every node from node 0, short in pairwise ``times`` (n, n):
+    nearest first, then 2-opt reversals while they shorten it."""
+    n = len(times)
+    order, left = [0], set(range(1, n))
+    while left:
+        nearest = min(left, key=lambda j: times[order[-1], j])
+        order.append(nearest)
+        left.remove(nearest)
+    better = True
+    while better:
+        better = False
+        for i in range(1, n - 1):
+            for j in range(i + 1, n):
+                a, b = order[i - 1], order[i]
+                c, d = order[j], order[j + 1] if j + 1 < n else None
+                old = times[a, b] + (times[c, d] if d is not None else 0.0)
+                new = times[a, c] + (times[b, d] if d is not None else 0.0)
+                if new < old - 1e-9:
+                    order[i:j + 1] = order[i:j + 1][::-1]
+                    better = True
+    return order
 
 
 def fit_calibration(sightings: list[Sighting], intrinsics: Intrinsics, plate: DotPlate,

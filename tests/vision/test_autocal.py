@@ -245,3 +245,22 @@ def test_exact_sightings_give_the_exact_arm_and_mismatched_ones_are_refused():
     wrong, lens = _synthetic_sightings(arm, shuffle=True)
     with pytest.raises(autocal.CalibrationFailed, match="calibration failed: .*nothing was"):
         autocal.solve(wrong, lens, autocal.DotPlate(), 25.0, 4.5, 3.0)
+
+
+def test_the_sightings_are_visited_in_an_order_quick_to_travel():
+    """The Halton set jumps across the field and the yaws; the visiting order (every pose
+    once, from where the head is) takes far less travel, by the robot's own motion model."""
+    from labflow_marlin.driver import motion_model
+
+    model = motion_model(Marlin.Params(port="unused"))
+    arm = autocal.PivotArm(25.0)
+    poses = [p for p, _, _ in autocal.targets((0.0, 0.0, 120.0, 90.0), 16)]
+    commands = np.array([[0.0, 0.0, 0.0]] + [arm.command_for(p).as_list() for p in poses])
+    times = model.time_matrix(commands)
+    order = autocal.travel_order(times)
+    assert order[0] == 0 and sorted(order) == list(range(17))
+
+    def path(o):
+        return sum(times[a, b] for a, b in zip(o, o[1:]))
+
+    assert path(order) < 0.75 * path(list(range(17))), (path(order), path(list(range(17))))

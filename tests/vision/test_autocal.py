@@ -261,6 +261,6 @@ def test_the_sightings_are_visited_in_an_order_quick_to_travel():
     assert order[0] == 0 and sorted(order) == list(range(17))
 
     def path(o):
-        return sum(times[a, b] for a, b in zip(o, o[1:]))
+        return sum(times[a, b] for a, b in zip(o[:-1], o[1:], strict=True))
 
     assert path(order) < 0.75 * path(list(range(17))), (path(order), path(list(range(17))))

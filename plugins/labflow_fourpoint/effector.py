@@ -330,6 +330,7 @@ class FourPointProbe(ContactEffector):
             lap("contact_settle")
             contact, seat = await self._seat(contact)
             lap("contact_check")
+            self._book_lead("contact_settle", "contact_check")
             if seat.failed:
                 return Readings(None, None, seat, contact)
             await self._wait_dark()  # what is left of the decay, before the dark sweep
@@ -378,6 +379,7 @@ class FourPointProbe(ContactEffector):
         during = lift if self.p.led_decay == "overlapped" else _nothing
         lit = await self._sweep(during, lap, "lit_sweep", before=make_safe)
         lap("lit_transfer")
+        self._book_lead("led_settle", "lit_sweep")
         return dark, lit, 0.5 * (start + lit_end[0])
 
     async def full_sweeps(self, lap: Lap) -> tuple[Sweep, Sweep, float]:
@@ -473,6 +475,14 @@ class FourPointProbe(ContactEffector):
         on (the next query sent just before its end)."""
         if hasattr(self.light, "wait_lit"):
             await self.light.wait_lit(**self._early(self.light.wait_lit))
+
+    def _book_lead(self, wait: str, query: str) -> None:
+        """Book the ``query_lead_s`` that ``query``'s phase began inside ``wait``'s (its query
+        sent before the wait ended) to ``wait``, so each phase reads as it is: the wait whole,
+        the query less its round trip."""
+        lead = min(self.p.query_lead_s, self.timing.get(query, 0.0))
+        self.timing[wait] = self.timing.get(wait, 0.0) + lead
+        self.timing[query] = self.timing.get(query, 0.0) - lead
 
     def _early(self, wait: Any) -> dict[str, float]:
         return {"early_s": self.p.query_lead_s} if _takes(wait, "early_s") else {}

@@ -271,4 +271,5 @@ def test_the_check_comes_before_the_decay_and_queries_go_out_a_round_trip_early(
     lit = steps.index("meter read lit")
     assert steps[lit - 1] == "wait lit, 0.03 s early"
     assert "light on all, settle apart" in steps[start:lit]
-    assert probe.timing["contact_settle"] == pytest.approx(0.27, abs=0.02)
+    # The settle is waited whole but for the check's lead (which is booked to it).
+    assert probe.timing["contact_settle"] >= 0.27

@@ -24,14 +24,16 @@ devices:
           leds: {corrupt: 0.01, direction: from_device}
         events:
           # Triggered by the device's Nth line or message, so that they act early enough
-          # for a small slide too. The source meter hears 34 messages per contact (15 on
-          # open): message 17 is the first contact's touchdown check, and the reading run
-          # after message 227 is the seventh contact's dark sweep (after its touchdown check
-          # and its contact check).
+          # for a small slide too. The source meter hears about 20 messages per contact (15
+          # on open): message 17 is the first contact's touchdown check, and the reading run
+          # from message 243 is a later contact's dark sweep (after its touchdown check and
+          # its contact check). The counts move with the motion's commands (the Marlin's
+          # 120th line, the disconnect, comes where it comes): re-check them when those
+          # change (tests/soak/test_faults.py).
           - {device: marlin, kind: corrupt, on_command: 40, direction: from_device}
           - {device: keithley, kind: timeout, on_command: 17}
           - {device: marlin, kind: disconnect, on_command: 120, duration_s: 2}
-          - {device: keithley, kind: compliance, on_command: 227}
+          - {device: keithley, kind: compliance, on_command: 243}
   camera:
     plugin: sim-camera
     params: {address: "${lab.camera}"}

@@ -412,14 +412,14 @@ async def _visiting_order(motion: Any, arm: PivotArm, poses: list[Pose]) -> list
 
 
 def travel_order(times: np.ndarray) -> list[int]:
-    """An open path through every node from node 0, short in pairwise ``times`` (n, n):
-    nearest first, then 2-opt reversals while they shorten it."""
+    """An open path through every node from node 0, short in pairwise ``times`` (n, n): the
+    ``nearest`` planner's greedy path, then 2-opt reversals while they shorten it (both
+    deterministic, so a run's sightings are visited alike every time)."""
+    from labflow.plugins import get_registry, instantiate
+
+    nearest = instantiate(get_registry().get("planner", "nearest"), {})
     n = len(times)
-    order, left = [0], set(range(1, n))
-    while left:
-        nearest = min(left, key=lambda j: times[order[-1], j])
-        order.append(nearest)
-        left.remove(nearest)
+    order = [0, *(k + 1 for k in nearest.plan(times))]
     better = True
     while better:
         better = False

@@ -176,52 +176,50 @@ def test_registered_poses_are_taken_back_onto_the_slide_as_imaged():
     assert again.theta_deg == pytest.approx(imaged.theta_deg)
 
 
-def test_kept_runs_are_judged_again_without_running(small_run, tmp_path, capsys):
-    import argparse
-    import json
+def _kept_fixed_arm(run_dir: Path, tmp_path: Path) -> Path:
+    """A kept bench folder whose fixed arm is ``run_dir`` (seeds 3000-3001), as --keep leaves."""
     import shutil
 
-    from labflow_maps.bench import MapsBench
-
-    run_dir, _ = small_run
     recipe = Path(__file__).resolve().parents[2] / "recipes" / "photoconductivity-campaign.yaml"
     arm_recipe(recipe, "fixed", 2, 3000, tmp_path / "kept" / "fixed", {})
     shutil.copytree(run_dir, tmp_path / "kept" / "fixed" / "run",
                     ignore=shutil.ignore_patterns("report"))
-    args = argparse.Namespace(pipeline=True, judge=str(tmp_path / "kept"), slides=None,
-                              seed=None, arm="both", policy="disagreement", max_extra=3,
-                              recipe=None, json=str(tmp_path / "maps.json"), keep=None)
+    return tmp_path / "kept"
+
+
+def _judge_again(kept: Path, out: Path, **extra) -> dict:
+    """``labflow bench maps --pipeline --judge KEPT --json OUT``; the JSON it wrote."""
+    import argparse
+    import json
+
+    from labflow_maps.bench import MapsBench
+
+    args = argparse.Namespace(pipeline=True, judge=str(kept), slides=None, seed=None,
+                              arm="both", policy="disagreement", max_extra=3, recipe=None,
+                              json=str(out), keep=None, **extra)
     assert MapsBench().run(args) == 0
-    figures_ = json.loads((tmp_path / "maps.json").read_text())
+    return json.loads(out.read_text())
+
+
+def test_kept_runs_are_judged_again_without_running(small_run, tmp_path, capsys):
+    run_dir, _ = small_run
+    kept = _kept_fixed_arm(run_dir, tmp_path)
+    figures_ = _judge_again(kept, tmp_path / "maps.json")
     assert list(figures_) == ["fixed"]
     assert figures_["fixed"]["seeds"] == [3000, 3001]
     assert figures_["fixed"]["films"] == len(judge_run(run_dir, {}))
     assert "judged again from" in capsys.readouterr().out
-    assert (tmp_path / "kept" / "fixed" / "films.json").is_file()
+    assert (kept / "fixed" / "films.json").is_file()
 
 
 def test_map_model_judges_kept_runs_with_the_asked_map(small_run, tmp_path, capsys):
-    import argparse
-    import json
-    import shutil
-
-    from labflow_maps.bench import MapsBench
-
     run_dir, _ = small_run
-    recipe = Path(__file__).resolve().parents[2] / "recipes" / "photoconductivity-campaign.yaml"
-    arm_recipe(recipe, "fixed", 2, 3000, tmp_path / "kept" / "fixed", {})
-    shutil.copytree(run_dir, tmp_path / "kept" / "fixed" / "run",
-                    ignore=shutil.ignore_patterns("report"))
+    kept = _kept_fixed_arm(run_dir, tmp_path)
     medians = {}
     for model in ("gaussian", "line-gp"):
-        args = argparse.Namespace(pipeline=True, judge=str(tmp_path / "kept"), slides=None,
-                                  seed=None, arm="both", policy="disagreement", max_extra=3,
-                                  recipe=None, json=str(tmp_path / f"{model}.json"), keep=None,
-                                  map_model=model)
-        assert MapsBench().run(args) == 0
+        figures_ = _judge_again(kept, tmp_path / f"{model}.json", map_model=model)
         assert f"maps: {model}" in capsys.readouterr().out
-        medians[model] = json.loads((tmp_path / f"{model}.json").read_text())["fixed"][
-            "map_rmse_median"]
+        medians[model] = figures_["fixed"]["map_rmse_median"]
     rows = judge_run(run_dir, {"map_model": "line-gp"})
     assert medians["line-gp"] == pytest.approx(
         float(np.median([r["rmse"] for r in rows if r["rmse"] is not None])), abs=1e-4)

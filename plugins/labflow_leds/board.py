@@ -171,10 +171,7 @@ class LedBoard:
         wait."""
         if self._on_at is None or not self.wanted:
             return 0.0
-        left = self.p.settle_s - (clocks.get().now() - self._on_at) - early_s
-        if left > 0:
-            await clocks.get().sleep(left)
-        return max(0.0, left)
+        return await _wait_out(self._on_at, self.p.settle_s - early_s)
 
     async def off(self) -> None:
         """Every channel off; the decay starts now (see :meth:`wait_dark`)."""
@@ -189,10 +186,7 @@ class LedBoard:
         :meth:`wait_lit`); returns the wait."""
         if self._off_at is None or self.wanted:
             return 0.0
-        left = self.p.decay_s - (clocks.get().now() - self._off_at) - early_s
-        if left > 0:
-            await clocks.get().sleep(left)
-        return max(0.0, left)
+        return await _wait_out(self._off_at, self.p.decay_s - early_s)
 
     async def state(self) -> dict[int, tuple[bool, int]]:
         """``{channel: (on, duty)}`` as the board reports it."""
@@ -201,3 +195,11 @@ class LedBoard:
         if len(found) != self.channels:
             raise LineError(f"led-board: STATE? gave {reply!r}")
         return found
+
+
+async def _wait_out(since: float, span_s: float) -> float:
+    """Sleep for what is left of ``span_s`` seconds after ``since``; returns that wait."""
+    left = span_s - (clocks.get().now() - since)
+    if left > 0:
+        await clocks.get().sleep(left)
+    return max(0.0, left)
